@@ -1,0 +1,1 @@
+"""The trust monitor: trust features, the STL model, active learning, feedback, escalation and views."""

@@ -1,0 +1,42 @@
+"""`trust-monitor`: one entry point, a subcommand per job.
+
+Subcommands are listed here and imported only when used, so `--help` is quick and a part being
+built does not break the others. Each module exposes `configure(parser)` and `run(args) -> int`.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "record": ("bridge.commands.record", "record MAVLink from links (default: the bundled fake SITL) to MCAP"),
+    "inspect": ("bridge.commands.inspect", "summarise an MCAP or tlog file per robot"),
+    "export-tlog": ("bridge.commands.export_tlog", "write an MCAP recording's raw frames as a .tlog"),
+    "recover": ("bridge.commands.recover", "rebuild a cut-short MCAP file from its complete chunks"),
+    "bench": ("trust_monitor.bench.cli", "reproduce the paper's experiments with simulated operators"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="trust-monitor", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    argv = sys.argv[1:] if argv is None else argv
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            mod = importlib.import_module(module)
+            mod.configure(p)
+            p.set_defaults(_run=mod.run)
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
