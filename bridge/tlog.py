@@ -1,0 +1,190 @@
+"""Telemetry logs (.tlog, as written by QGroundControl, MAVProxy and Mission Planner): read and write.
+
+A tlog is a plain sequence of records, each an 8-byte big-endian timestamp (µs since the Unix epoch)
+followed by one MAVLink frame exactly as on the wire. There is no header and no length field, so a
+reader finds the record boundaries from the frame headers; when a frame header is damaged it scans
+forward to the next place where a plausible timestamp is followed by a MAVLink start byte. Nothing
+is dropped: bytes between good records come out as one chunk of their own, for the frame parser to
+count as garbage.
+"""
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from bridge.frames import RawChunk
+
+log = logging.getLogger(__name__)
+
+MAGIC_V1 = 0xFE
+MAGIC_V2 = 0xFD
+_SIGNED = 0x01  # MAVLink2 incompat flag: a 13-byte signature follows the CRC
+_TS = struct.Struct(">Q")
+
+# Timestamps outside 2001..2100 are not µs since the epoch: such a "record" is garbage.
+_TS_MIN_US = 1_000_000_000_000_000
+_TS_MAX_US = 4_102_444_800_000_000
+
+
+class TlogFormatError(ValueError):
+    """The file does not look like a tlog at all."""
+
+
+def frame_length(buf: bytes | bytearray, i: int) -> int:
+    """Length in bytes of the MAVLink frame that starts at buf[i], from its header.
+
+    Returns 0 if buf[i] is not a start byte, and -1 if the header is not complete in buf yet.
+    """
+    n = len(buf)
+    if i >= n:
+        return -1
+    magic = buf[i]
+    if magic == MAGIC_V2:
+        if i + 3 > n:
+            return -1
+        return 12 + buf[i + 1] + (13 if buf[i + 2] & _SIGNED else 0)
+    if magic == MAGIC_V1:
+        if i + 2 > n:
+            return -1
+        return 8 + buf[i + 1]
+    return 0
+
+
+@dataclass
+class TlogReader:
+    """Iterates a tlog's records as RawChunks (link = the file's path, recv_ns from the timestamps).
+
+    After iteration: `records` frames read, `garbage_chunks`/`garbage_bytes` stretches that were not
+    records (passed on as chunks of their own, never dropped).
+    """
+
+    path: Path
+    records: int = 0
+    garbage_chunks: int = 0
+    garbage_bytes: int = 0
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+
+    def __iter__(self) -> Iterator[RawChunk]:
+        data = self.path.read_bytes()
+        link = str(self.path)
+        if data and self._record_at(data, 0, None) <= 0:
+            raise TlogFormatError(f"{self.path}: not a tlog (no timestamped MAVLink frame at the start)")
+        pos, last_us, n = 0, None, len(data)
+        while pos < n:
+            size = self._record_at(data, pos, last_us)
+            if size > 0:
+                last_us = _TS.unpack_from(data, pos)[0]
+                self.records += 1
+                yield RawChunk(link, last_us * 1000, data[pos + 8 : pos + size])
+                pos += size
+                continue
+            end = self._resync(data, pos + 1, last_us)
+            self.garbage_chunks += 1
+            self.garbage_bytes += end - pos
+            log.warning("%s: %d bytes at offset %d are not a tlog record", self.path, end - pos, pos)
+            yield RawChunk(link, (last_us or 0) * 1000, data[pos:end])
+            pos = end
+
+    @staticmethod
+    def _record_at(data: bytes, pos: int, last_us: int | None) -> int:
+        """Size of the record (timestamp + frame) at data[pos], or 0 if there is none there.
+
+        A record counts only if its timestamp is plausible and the next record (if any) also starts
+        with a MAVLink start byte, so a damaged length byte is caught rather than followed.
+        """
+        if pos + 8 >= len(data):
+            return 0
+        ts = _TS.unpack_from(data, pos)[0]
+        if last_us is None:
+            if not _TS_MIN_US <= ts <= _TS_MAX_US:
+                return 0
+        elif abs(ts - last_us) > 3 * 86_400_000_000:  # mavutil's tolerance: 3 days
+            return 0
+        flen = frame_length(data, pos + 8)
+        if flen <= 0 or pos + 8 + flen > len(data):
+            return 0
+        nxt = pos + 8 + flen
+        if nxt < len(data) and frame_length(data, nxt + 8) == 0:
+            return 0
+        return 8 + flen
+
+    def _resync(self, data: bytes, start: int, last_us: int | None) -> int:
+        """Offset of the next plausible record at or after start (len(data) if none)."""
+        pos, n = start, len(data)
+        while pos < n:
+            hits = [h for h in (data.find(b"\xfd", pos + 8), data.find(b"\xfe", pos + 8)) if h >= 0]
+            if not hits:
+                return n
+            cand = min(hits) - 8
+            if self._record_at(data, cand, last_us) > 0:
+                return cand
+            pos = cand + 1
+        return n
+
+
+def read_chunks(path: str | Path) -> Iterator[RawChunk]:
+    """A tlog's frames as RawChunks, in file order (see TlogReader for the counts)."""
+    return iter(TlogReader(Path(path)))
+
+
+class TlogWriter:
+    """Writes RawChunks as a tlog: one timestamped record per complete frame.
+
+    Chunks of a stream link may hold several frames or part of one, so each link's bytes are
+    re-framed first; a partial frame waits for that link's next chunk. Bytes that are not frames
+    (line noise) cannot be represented in a tlog: they are counted in `skipped_bytes`.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._file = open(self.path, "wb")
+        self._pending: dict[tuple[str, bool], bytearray] = {}
+        self.frames = 0
+        self.skipped_bytes = 0
+
+    def write(self, chunk: RawChunk) -> None:
+        key = (chunk.link, chunk.tx)
+        buf = self._pending.setdefault(key, bytearray())
+        buf += chunk.data
+        stamp = _TS.pack(chunk.recv_ns // 1000)
+        out = self._file
+        i, n = 0, len(buf)
+        while i < n:
+            flen = frame_length(buf, i)
+            if flen == 0:
+                nxt = min((h for h in (buf.find(b"\xfd", i), buf.find(b"\xfe", i)) if h >= 0), default=n)
+                self.skipped_bytes += nxt - i
+                i = nxt
+                continue
+            if flen < 0 or i + flen > n:
+                break
+            out.write(stamp)
+            out.write(buf[i : i + flen])
+            self.frames += 1
+            i += flen
+        del buf[:i]
+
+    def close(self) -> None:
+        """Flush; a partial frame left at the end of a link is counted as skipped."""
+        self.skipped_bytes += sum(len(b) for b in self._pending.values())
+        self._pending.clear()
+        self._file.close()
+
+    def __enter__(self) -> TlogWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_chunks(chunks: Iterable[RawChunk], path: str | Path) -> TlogWriter:
+    """Write chunks as a tlog; returns the (closed) writer for its counts."""
+    with TlogWriter(path) as writer:
+        for chunk in chunks:
+            writer.write(chunk)
+    return writer
