@@ -57,12 +57,15 @@ def frame_length(buf: bytes | bytearray, i: int) -> int:
 class TlogReader:
     """Iterates a tlog's records as RawChunks (link = the file's path, recv_ns from the timestamps).
 
-    After iteration: `records` frames read, `garbage_chunks`/`garbage_bytes` stretches that were not
-    records (passed on as chunks of their own, never dropped).
+    After iteration: `records` frames read (a frame may still fail its CRC: that is the parser's
+    verdict), `damaged` frames whose length byte was wrong (passed on cut at the next record), and
+    `garbage_chunks`/`garbage_bytes` stretches that were not records at all (passed on as chunks of
+    their own, timestamp bytes included, never dropped).
     """
 
     path: Path
     records: int = 0
+    damaged: int = 0
     garbage_chunks: int = 0
     garbage_bytes: int = 0
 
@@ -71,58 +74,57 @@ class TlogReader:
 
     def __iter__(self) -> Iterator[RawChunk]:
         data = self.path.read_bytes()
-        link = str(self.path)
-        if data and self._record_at(data, 0, None) <= 0:
+        link, n = str(self.path), len(data)
+        if n and not self._starts_record(data, 0, None):
             raise TlogFormatError(f"{self.path}: not a tlog (no timestamped MAVLink frame at the start)")
-        pos, last_us, n = 0, None, len(data)
+        pos, last_us = 0, None
         while pos < n:
-            size = self._record_at(data, pos, last_us)
-            if size > 0:
-                last_us = _TS.unpack_from(data, pos)[0]
-                self.records += 1
-                yield RawChunk(link, last_us * 1000, data[pos + 8 : pos + size])
-                pos += size
+            if not self._starts_record(data, pos, last_us):
+                nxt = self._next_record(data, pos + 1, last_us)
+                yield self._garbage(link, last_us, data, pos, nxt)
+                pos = nxt
                 continue
-            end = self._resync(data, pos + 1, last_us)
-            self.garbage_chunks += 1
-            self.garbage_bytes += end - pos
-            log.warning("%s: %d bytes at offset %d are not a tlog record", self.path, end - pos, pos)
-            yield RawChunk(link, (last_us or 0) * 1000, data[pos:end])
+            last_us = _TS.unpack_from(data, pos)[0]
+            end = min(pos + 8 + frame_length(data, pos + 8), n)
+            if end < n and not self._starts_record(data, end, last_us):
+                nxt = self._next_record(data, pos + 9, last_us)
+                if nxt < end:  # a record starts inside this frame: its length byte is wrong
+                    self.damaged += 1
+                    end = nxt
+            self.records += 1
+            yield RawChunk(link, last_us * 1000, data[pos + 8 : end])
             pos = end
 
-    @staticmethod
-    def _record_at(data: bytes, pos: int, last_us: int | None) -> int:
-        """Size of the record (timestamp + frame) at data[pos], or 0 if there is none there.
+    def _garbage(self, link: str, last_us: int | None, data: bytes, start: int, end: int) -> RawChunk:
+        self.garbage_chunks += 1
+        self.garbage_bytes += end - start
+        log.warning("%s: %d bytes at offset %d are not a tlog record", self.path, end - start, start)
+        return RawChunk(link, (last_us or 0) * 1000, data[start:end])
 
-        A record counts only if its timestamp is plausible and the next record (if any) also starts
-        with a MAVLink start byte, so a damaged length byte is caught rather than followed.
-        """
-        if pos + 8 >= len(data):
-            return 0
+    @staticmethod
+    def _starts_record(data: bytes, pos: int, last_us: int | None) -> bool:
+        """A plausible timestamp at data[pos] followed by a MAVLink start byte."""
+        if pos + 8 >= len(data) or frame_length(data, pos + 8) == 0:
+            return False
         ts = _TS.unpack_from(data, pos)[0]
         if last_us is None:
-            if not _TS_MIN_US <= ts <= _TS_MAX_US:
-                return 0
-        elif abs(ts - last_us) > 3 * 86_400_000_000:  # mavutil's tolerance: 3 days
-            return 0
-        flen = frame_length(data, pos + 8)
-        if flen <= 0 or pos + 8 + flen > len(data):
-            return 0
-        nxt = pos + 8 + flen
-        if nxt < len(data) and frame_length(data, nxt + 8) == 0:
-            return 0
-        return 8 + flen
+            return _TS_MIN_US <= ts <= _TS_MAX_US
+        return abs(ts - last_us) <= 3 * 86_400_000_000  # mavutil's tolerance: 3 days
 
-    def _resync(self, data: bytes, start: int, last_us: int | None) -> int:
-        """Offset of the next plausible record at or after start (len(data) if none)."""
+    def _next_record(self, data: bytes, start: int, last_us: int | None) -> int:
+        """Offset of the next record at or after start (len(data) if none): a record start whose
+        frame is followed by another record start or the end of the file, which random bytes and
+        payloads almost never mimic."""
         pos, n = start, len(data)
         while pos < n:
             hits = [h for h in (data.find(b"\xfd", pos + 8), data.find(b"\xfe", pos + 8)) if h >= 0]
             if not hits:
                 return n
             cand = min(hits) - 8
-            if self._record_at(data, cand, last_us) > 0:
-                return cand
+            if self._starts_record(data, cand, last_us):
+                end = cand + 8 + frame_length(data, cand + 8)
+                if end >= n or self._starts_record(data, end, last_us):
+                    return cand
             pos = cand + 1
         return n
 
