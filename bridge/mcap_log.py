@@ -185,9 +185,12 @@ class Recorder:
     def on_state(self, sysid: int, state: Any) -> None:
         """Ingest listener: a robot's state changed; written at most `state_hz` per robot."""
         now = self.clock()
-        if now < self._next_state_ns.get(sysid, 0):
+        due = self._next_state_ns.get(sysid)
+        if due is not None and now < due:
             return
-        self._next_state_ns[sysid] = now + int(1e9 / self.config.state_hz)
+        period = int(1e9 / self.config.state_hz)
+        # keep to the rate on average (next due one period after the last due), unless far behind
+        self._next_state_ns[sysid] = due + period if due is not None and now - due < period else now + period
         doc = state.to_json()
         self.write(state_topic(sysid), doc, now)
         fix = _location_fix(sysid, state, now)

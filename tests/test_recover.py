@@ -1,0 +1,132 @@
+"""Files cut short: a writer killed with SIGKILL, truncated files, recovery, and what it keeps."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from bridge.frames import RawChunk
+from bridge.mcap_log import LogFormatError, McapRawReader, Recorder, recover
+
+RERUN = Path(sys.executable).parent / "rerun"
+
+# Writes numbered raw messages until killed. After each write it looks at the recorder's flush count;
+# when that moved, the flush thread took the lock after the previous look, so every message written
+# before that look is on disk: it prints "durable N" for them.
+KILLED_WRITER = """
+import sys, time
+from bridge.frames import RawChunk
+from bridge.mcap_log import Recorder, RecorderConfig
+rec = Recorder(sys.argv[1], RecorderConfig(flush_s=0.2))
+written = seen = before = 0
+while True:
+    rec.write_raw(RawChunk("udpin:127.0.0.1:14540", time.time_ns(), written.to_bytes(4, "little") * 8))
+    written += 1
+    if rec.flushes != seen:
+        seen = rec.flushes
+        print("durable", before, flush=True)
+    before = written
+    time.sleep(0.0005)
+"""
+
+
+def numbered(chunks) -> list[int]:
+    return [int.from_bytes(c.data[:4], "little") for c in chunks]
+
+
+def test_sigkill_loses_nothing_that_was_flushed(tmp_path):
+    path = tmp_path / "killed.mcap"
+    child = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, path], stdout=subprocess.PIPE, text=True,
+                             cwd=Path(__file__).resolve().parents[1])
+    durable = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(durable) < 3 and time.monotonic() < deadline:
+            line = child.stdout.readline()
+            if not line:
+                break
+            durable.append(int(line.split()[1]))
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    assert len(durable) == 3, "the writer never flushed on its own"
+    assert durable == sorted(durable) and durable[-1] > 0
+
+    reader = McapRawReader(path)
+    direct = numbered(reader)
+    assert reader.cut_short is not None  # no footer: the writer never finished
+    assert direct == list(range(len(direct))) and len(direct) >= durable[-1]
+
+    report = recover(path, tmp_path / "recovered.mcap")
+    assert not report.complete and report.messages == len(direct)
+    assert numbered(McapRawReader(tmp_path / "recovered.mcap")) == direct
+    with open(tmp_path / "recovered.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == len(direct)
+    if RERUN.exists():
+        check = subprocess.run([RERUN, "mcap", "check", tmp_path / "recovered.mcap"], capture_output=True, timeout=120)
+        assert check.returncode == 0, check.stderr
+    print(f"kept {len(direct)} messages; last flush reported {durable[-1]}")
+
+
+@pytest.fixture
+def batched(tmp_path):
+    """A finished file of 10 chunks of 50 messages, and the file size after each chunk and its index
+    (a cut inside the index after a chunk keeps the chunk; a cut inside a chunk drops it)."""
+    path = tmp_path / "batched.mcap"
+    ends = []
+    with Recorder(path) as rec:
+        for k in range(10):
+            for i in range(50):
+                n = k * 50 + i
+                rec.write_raw(RawChunk("tcp:127.0.0.1:5760", 10**18 + n, n.to_bytes(4, "little") * 10))
+            rec.flush()
+            ends.append(path.stat().st_size)
+    return path, ends
+
+
+def test_truncated_file_keeps_exactly_its_complete_chunks(batched, tmp_path):
+    path, ends = batched
+    data = path.read_bytes()
+    cuts = [(8, 0), (20, 0), (ends[0] - 1, 50), (ends[0], 50), (ends[3] + 17, 200), (ends[8] + 200, 450),
+            (ends[9], 500)]
+    for cut, expected in cuts:
+        short = tmp_path / f"cut{cut}.mcap"
+        short.write_bytes(data[:cut])
+        reader = McapRawReader(short)
+        assert numbered(reader) == list(range(expected)), cut
+        assert reader.cut_short is not None
+        report = recover(short, tmp_path / f"rec{cut}.mcap")
+        assert (report.messages, report.complete) == (expected, False), cut
+        assert report.error and 0 <= report.dropped_bytes <= cut
+        assert numbered(McapRawReader(tmp_path / f"rec{cut}.mcap")) == list(range(expected))
+
+
+def test_recovering_a_finished_file_copies_everything(batched, tmp_path):
+    path, _ = batched
+    report = recover(path, tmp_path / "copy.mcap")
+    assert (report.messages, report.complete, report.error, report.dropped_bytes) == (500, True, None, 0)
+    assert list(McapRawReader(tmp_path / "copy.mcap")) == list(McapRawReader(path))
+
+
+def test_a_corrupt_chunk_fails_its_crc_and_the_rest_is_dropped(batched, tmp_path):
+    path, ends = batched
+    data = bytearray(path.read_bytes())
+    data[ends[4] + 100] ^= 0x55  # inside the 6th chunk's compressed data
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    report = recover(bad, tmp_path / "rec.mcap")
+    assert report.messages == 250 and not report.complete and report.error
+    assert numbered(McapRawReader(bad)) == list(range(250))
+
+
+def test_recover_refuses_a_file_that_is_not_mcap(tmp_path):
+    src = tmp_path / "x.mcap"
+    src.write_bytes(os.urandom(1000))
+    with pytest.raises(LogFormatError):
+        recover(src, tmp_path / "y.mcap")
