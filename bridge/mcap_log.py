@@ -317,6 +317,7 @@ class McapRawReader:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        _check_magic(self.path)  # fail here, before the caller opens its output
         self.messages = 0  # raw messages yielded
         self.chunks = 0  # MCAP chunks read
         self.cut_short: str | None = None  # why reading stopped before the end of the data section
@@ -324,8 +325,7 @@ class McapRawReader:
     def __iter__(self) -> Iterator[RawChunk]:
         channels: dict[int, RawChannel | None] = {}
         with open(self.path, "rb") as f:
-            if f.read(8) != MAGIC:
-                raise LogFormatError(f"{self.path}: not an MCAP file (bad magic)")
+            f.seek(len(MAGIC))
             read = f.read
             while True:
                 head = read(9)
@@ -412,6 +412,12 @@ def _parse_channel(buf: bytes, pos: int) -> tuple[int, str, str, dict[str, str]]
     return cid, topic, encoding, metadata
 
 
+def _check_magic(path: Path) -> None:
+    with open(path, "rb") as f:
+        if f.read(len(MAGIC)) != MAGIC:
+            raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
+
+
 def read_chunks(path: str | Path) -> Iterator[RawChunk]:
     """An MCAP file's raw MAVLink chunks (rx and tx) in file order; see McapRawReader."""
     return iter(McapRawReader(path))
@@ -438,9 +444,7 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
     are rebuilt by the writer.
     """
     src, dst = Path(src), Path(dst)
-    with open(src, "rb") as f:
-        if f.read(8) != MAGIC:
-            raise LogFormatError(f"{src}: not an MCAP file (bad magic)")
+    _check_magic(src)
     size = src.stat().st_size
     messages, error, complete, last_good = 0, None, False, 8
     schemas: dict[int, int] = {}  # source id -> new id

@@ -94,11 +94,15 @@ class TlogReader:
             self.records += 1
             yield RawChunk(link, last_us * 1000, data[pos + 8 : end])
             pos = end
+        if self.damaged or self.garbage_chunks:
+            log.warning("%s: %d frames with a damaged length, %d bytes in %d stretches that were not tlog "
+                        "records (passed on to the parser)", self.path, self.damaged, self.garbage_bytes,
+                        self.garbage_chunks)
 
     def _garbage(self, link: str, last_us: int | None, data: bytes, start: int, end: int) -> RawChunk:
         self.garbage_chunks += 1
         self.garbage_bytes += end - start
-        log.warning("%s: %d bytes at offset %d are not a tlog record", self.path, end - start, start)
+        log.debug("%s: %d bytes at offset %d are not a tlog record", self.path, end - start, start)
         return RawChunk(link, (last_us or 0) * 1000, data[start:end])
 
     @staticmethod
