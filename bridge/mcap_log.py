@@ -191,7 +191,7 @@ class Recorder:
         period = int(1e9 / self.config.state_hz)
         # keep to the rate on average (next due one period after the last due), unless far behind
         self._next_state_ns[sysid] = due + period if due is not None and now - due < period else now + period
-        doc = state.to_json()
+        doc = state.to_json(now)
         self.write(state_topic(sysid), doc, now)
         fix = _location_fix(sysid, state, now)
         if fix is not None:

@@ -151,7 +151,7 @@ def test_location_fix_is_a_foxglove_protobuf(tmp_path):
     class Fix:  # the attributes the recorder reads from a robot state
         lat, lon, alt = 47.3977, 8.5456, 488.0
 
-        def to_json(self):
+        def to_json(self, now_ns=None):
             return {"lat": self.lat, "lon": self.lon, "alt": self.alt}
 
     path = tmp_path / "loc.mcap"
@@ -176,7 +176,7 @@ def test_state_is_decimated_per_robot(tmp_path):
     class State:
         lat = lon = alt = None
 
-        def to_json(self):
+        def to_json(self, now_ns=None):
             return {"mode": "HOLD"}
 
     ticks = iter(range(T0, T0 + 10**12, 10**8))  # the clock moves 0.1 s per call
