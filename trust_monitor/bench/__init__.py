@@ -1,0 +1,1 @@
+"""`trust-monitor bench`: the paper's experiments reproduced with simulated operators."""
