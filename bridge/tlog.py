@@ -71,12 +71,14 @@ class TlogReader:
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
+        with open(self.path, "rb") as f:  # fail here, before the caller opens its output
+            head = f.read(16)
+        if head and not self._starts_record(head, 0, None):
+            raise TlogFormatError(f"{self.path}: not a tlog (no timestamped MAVLink frame at the start)")
 
     def __iter__(self) -> Iterator[RawChunk]:
         data = self.path.read_bytes()
         link, n = str(self.path), len(data)
-        if n and not self._starts_record(data, 0, None):
-            raise TlogFormatError(f"{self.path}: not a tlog (no timestamped MAVLink frame at the start)")
         pos, last_us = 0, None
         while pos < n:
             if not self._starts_record(data, pos, last_us):
