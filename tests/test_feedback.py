@@ -1,0 +1,114 @@
+"""Feedback store: round trip into training arrays, append-only, and survival of a killed writer."""
+from __future__ import annotations
+
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from trust_monitor.feedback import FeedbackStore, Preference, Rating, WindowRef
+
+NAMES = ("avg_speed", "formation_error", "heading_variance")
+
+
+def ref(i: int, robot: int = 1) -> WindowRef:
+    return WindowRef("flight.mcap", robot, 10.0 * i, 10.0 * i + 10,
+                     {"avg_speed": 1.0 + i, "formation_error": 0.5 * i, "heading_variance": 0.01 * i})
+
+
+def test_round_trip_into_training_arrays(tmp_path):
+    with FeedbackStore(tmp_path / "fb.sqlite") as store:
+        ids = [store.append(Rating(ref(i), level, "ana", "m1")) for i, level in enumerate([-1, 0.5, 1])]
+        ids.append(store.append(Preference(ref(3, robot=2), ref(4, robot=5), True, "ben", "m2")))
+        assert ids == [1, 2, 3, 4] and len(store) == 4
+    with FeedbackStore(tmp_path / "fb.sqlite") as store:  # reopened: everything is on disk
+        psi, levels = store.training_levels(NAMES)
+        assert psi.shape == (3, 3) and levels.tolist() == [-1.0, 0.5, 1.0]
+        assert psi[2].tolist() == [3.0, 1.0, 0.02]
+        p, q, prefer = store.training_preferences(NAMES)
+        assert p.shape == q.shape == (1, 3) and prefer.tolist() == [True]
+        pref = store.preferences()[0]
+        assert (pref.p.robot, pref.q.robot, pref.who, pref.model_version) == (2, 5, "ben", "m2")
+        assert store.ratings()[1].window == ref(1)
+        # a subset or a reordering of the stored features reads back too; a missing one is named
+        assert store.training_levels(("heading_variance",))[0].shape == (3, 1)
+        with pytest.raises(ValueError, match="lacks features"):
+            store.training_levels(("avg_speed", "battery"))
+
+
+def test_empty_store_gives_empty_arrays(tmp_path):
+    with FeedbackStore(tmp_path / "fb.sqlite") as store:
+        psi, levels = store.training_levels(NAMES)
+        assert psi.shape == (0, 3) and levels.shape == (0,)
+        assert store.training_preferences(NAMES)[0].shape == (0, 3)
+
+
+def test_bad_records_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="not a trust level"):
+        Rating(ref(0), 0.3, "ana", "m1")
+    with pytest.raises(ValueError, match="finite features"):
+        WindowRef("x", 1, 0, 1, {"avg_speed": float("nan")})
+    with FeedbackStore(tmp_path / "fb.sqlite") as store:
+        with pytest.raises(TypeError):
+            store.append("a rating")
+
+
+def test_store_is_append_only(tmp_path):
+    path = tmp_path / "fb.sqlite"
+    with FeedbackStore(path) as store:
+        store.append(Rating(ref(0), 1.0, "ana", "m1"))
+    db = sqlite3.connect(path)
+    for sql in ("UPDATE feedback SET level = -1", "DELETE FROM feedback"):
+        with pytest.raises(sqlite3.DatabaseError, match="append-only"):
+            db.execute(sql)
+    db.close()
+
+
+def test_not_a_store_is_a_clear_error(tmp_path):
+    path = tmp_path / "junk.sqlite"
+    path.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(ValueError, match="not a usable feedback store"):
+        FeedbackStore(path)
+
+
+WRITER = textwrap.dedent("""
+    import sys
+    from trust_monitor.feedback import FeedbackStore, Rating, WindowRef
+    store = FeedbackStore(sys.argv[1])
+    i = 0
+    while True:
+        w = WindowRef("live", 1 + i % 6, float(i), i + 1.0, {"avg_speed": float(i), "formation_error": 1.0,
+                                                            "heading_variance": 0.1})
+        print(store.append(Rating(w, (-1.0, 0.0, 1.0)[i % 3], "writer", "v1")), flush=True)
+        i += 1
+""")
+
+
+def test_killed_writer_loses_no_acknowledged_record(tmp_path):
+    path = tmp_path / "fb.sqlite"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True)
+    acknowledged = []
+    try:
+        for line in proc.stdout:
+            acknowledged.append(int(line))
+            if len(acknowledged) >= 60:
+                break
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        proc.stdout.close()
+    assert proc.returncode == -signal.SIGKILL
+    db = sqlite3.connect(path)
+    assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    db.close()
+    with FeedbackStore(path) as store:
+        ratings = store.ratings()
+        assert len(ratings) >= len(acknowledged)  # killed mid-write: maybe one more made it to disk
+        for i, r in enumerate(ratings):
+            assert r.window.features["avg_speed"] == float(i) and r.level == (-1.0, 0.0, 1.0)[i % 3]
+        store.append(Rating(ref(0), 0.0, "after", "v2"))  # the store goes on working
+        assert len(store) == len(ratings) + 1

@@ -1,0 +1,115 @@
+"""Active learning: which ψ to ask the operator to rate next.
+
+The paper scores a candidate ψ by least confidence plus maximum difference,
+
+    minimise  |f_θ(ψ) − T^demarc| + λ · S_C(ψ, Ψ^d)   subject to ψ in the feasible box,
+
+with S_C the cosine similarity to the already-labelled data Ψ^d. Two readings of that formula matter:
+
+- T^demarc: the paper defines it as the level values (−1, −.5, 0, .5, 1), but a prediction close to a
+  level value is the *most* confident one. Least confidence means close to a level *boundary*
+  (±0.25, ±0.75), which is also what the paper's Fig. 5 discussion describes. ``targets="boundaries"``
+  is the default; ``targets="levels"`` is the literal reading, kept so the benchmark can show the cost.
+- S_C(ψ, Ψ^d): taken as the largest similarity to any labelled row (the nearest neighbour), computed
+  on ψ as measured, as the paper does. On uncentred, non-negative features cosine similarity ignores
+  scale, so this term drives queries towards the box's coordinate axes.
+
+``strategy="paper"`` is that score, taken greedily: each pick joins Ψ^d before the next. The improved
+``strategy="kcenter"`` (default) keeps the more uncertain half of the candidates (near a boundary, or
+where ensemble members disagree) and among them picks greedily the farthest from everything labelled
+or already picked (k-center), with features scaled to the box so no unit dominates.
+
+:func:`rank_candidates` ranks given candidates (live windows); :func:`propose_queries` synthesises a
+batch inside the box by ranking a dense scrambled-Sobol sample of it (4096 points by default, about
+1/16 of each axis apart in 3-D), i.e. the box optimisation is a dense quasi-random search.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import qmc
+
+from trust_monitor.features import feature_box
+from trust_monitor.levels import BOUNDARIES, LEVELS
+from trust_monitor.model import STLModel
+
+STRATEGIES = ("paper", "kcenter")
+DEFAULT_STRATEGY = "kcenter"
+_TARGETS = {"boundaries": BOUNDARIES, "levels": LEVELS}
+
+
+def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: str = DEFAULT_STRATEGY,
+                    lam: float = 1.0, targets: str = "boundaries") -> np.ndarray:
+    """Pick up to ``n`` of the candidate rows worth asking about, best first.
+
+    candidates (C, F) and labelled (N, F, may be empty) are ψ rows in the model's feature order;
+    returns (min(n, C),) indices into candidates. ``lam`` and ``targets`` are the paper strategy's
+    trade-off weight and T^demarc reading (see the module docstring).
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    if targets not in _TARGETS:
+        raise ValueError(f"targets must be one of {tuple(_TARGETS)}, got {targets!r}")
+    candidates = np.asarray(candidates, dtype=float)
+    width = len(model.features)
+    labelled = np.asarray(labelled, dtype=float).reshape(-1, width)
+    n = min(int(n), len(candidates))
+    if n <= 0:
+        return np.zeros(0, dtype=int)
+    trust = model.predict(candidates)
+    if strategy == "paper":
+        confidence = np.abs(trust[:, None] - _TARGETS[targets]).min(axis=1)  # (C,) small = unsure
+        return _greedy_paper(confidence, candidates, labelled, n, lam)
+    unsure = np.abs(trust[:, None] - BOUNDARIES).min(axis=1) - model.uncertainty(candidates)
+    keep = np.argsort(unsure, kind="stable")[: max(n, (len(candidates) + 1) // 2)]
+    low, high = feature_box(model.features)
+    scaled = lambda x: 2 * (x - low) / (high - low) - 1  # noqa: E731
+    return keep[_greedy_kcenter(scaled(candidates[keep]), scaled(labelled), n)]
+
+
+def propose_queries(model: STLModel, existing_psi, low, high, n: int, seed: int = 0, *,
+                    strategy: str = DEFAULT_STRATEGY, pool: int = 4096, **options) -> np.ndarray:
+    """Synthesise ``n`` query ψ rows inside the box [low, high] (each (F,)): (n, F).
+
+    existing_psi (N, F) is the data already labelled; ``options`` go to :func:`rank_candidates`.
+    """
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    if low.shape != (len(model.features),) or high.shape != low.shape or not np.all(low < high):
+        raise ValueError(f"low and high must be ({len(model.features)},) with low < high")
+    sobol = qmc.Sobol(d=len(low), scramble=True, seed=seed)
+    candidates = qmc.scale(sobol.random(max(pool, n)), low, high)
+    return candidates[rank_candidates(model, candidates, existing_psi, n, strategy=strategy, **options)]
+
+
+def _greedy_paper(confidence: np.ndarray, candidates: np.ndarray, labelled: np.ndarray, n: int,
+                  lam: float) -> np.ndarray:
+    """Greedy minimisation of confidence + λ·max cosine similarity to labelled ∪ picked: (n,) indices."""
+    unit = _unit_rows(candidates)
+    # -1 (opposite of everything) is the neutral start when nothing is labelled yet
+    similarity = (unit @ _unit_rows(labelled).T).max(axis=1) if len(labelled) else np.full(len(unit), -1.0)
+    picked: list[int] = []
+    for _ in range(n):
+        score = confidence + lam * similarity
+        score[picked] = np.inf
+        picked.append(int(np.argmin(score)))
+        similarity = np.maximum(similarity, unit @ unit[picked[-1]])
+    return np.array(picked)
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def _greedy_kcenter(points: np.ndarray, labelled: np.ndarray, n: int) -> np.ndarray:
+    """Greedy k-center: each pick is the point farthest from labelled ∪ picked: (n,) indices.
+
+    With nothing labelled every gap is infinite and the first pick is row 0 (the most uncertain).
+    """
+    gap = np.full(len(points), np.inf)
+    if len(labelled):
+        gap = np.sqrt(((points[:, None, :] - labelled[None]) ** 2).sum(-1)).min(axis=1)
+    picked: list[int] = []
+    for _ in range(n):
+        picked.append(int(np.argmax(gap)))
+        gap = np.minimum(gap, np.sqrt(((points - points[picked[-1]]) ** 2).sum(-1)))
+        gap[picked] = -np.inf
+    return np.array(picked)
