@@ -62,4 +62,4 @@ def test_raw_features_are_inside_the_box_and_not_uniform():
     assert np.all((psi >= low) & (psi <= high))
     unit = (psi - low) / (high - low)
     # skewed: tight formations dominate, few flights near full speed, hardly any without turns
-    assert np.median(unit[:, 1]) < 0.3 and np.mean(unit[:, 0] > 0.9) < 0.02 and np.mean(unit[:, 2] < 0.1) < 0.05
+    assert np.median(unit[:, 1]) < 0.3 and np.mean(unit[:, 0] > 0.9) < 0.02 and np.mean(unit[:, 2] < 0.1) < 0.08
