@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
+import pickle
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -287,7 +288,7 @@ class STLModel:
         """Read a model written by :meth:`save`; a clear ValueError for anything else."""
         try:
             state = torch.load(io.BytesIO(Path(path).read_bytes()), weights_only=True)
-        except (OSError, RuntimeError, EOFError) as err:
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
             raise ValueError(f"cannot read an STL model from {path}: {err}") from None
         if not isinstance(state, dict) or state.get("format") != FORMAT:
             raise ValueError(f"{path} is not an STL model file ({FORMAT})")
