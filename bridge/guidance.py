@@ -1,0 +1,271 @@
+"""Guidance: hold / return / land / resume for one robot, confirmed by COMMAND_ACK, with retries.
+
+Encoding (COMMAND_LONG, target compid 1):
+
+    action   PX4 (unused params NaN)                   ArduPilot (unused params 0)
+    hold     DO_SET_MODE 176  p1=1 p2=4 p3=3 (LOITER)   DO_SET_MODE p1=1 p2=<LOITER|HOLD number>
+    rtl      DO_SET_MODE 176  p1=1 p2=4 p3=5 (RTL)      DO_SET_MODE p1=1 p2=<RTL number>
+    land     NAV_LAND 21                               NAV_LAND 21
+    resume   DO_SET_MODE 176  p1=1 p2=4 p3=4 (MISSION)  DO_SET_MODE p1=1 p2=<AUTO number>
+
+(p1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED; p2/p3 = PX4 main/sub mode; ArduPilot's numbers per vehicle
+type from pymavlink's mode tables.) The robot's autopilot comes from its HEARTBEAT; PX4 is assumed
+when unknown.
+
+A command is sent, then resent (confirmation 1, 2, ...) each `timeout_s` (0.5 s) without an ACK, up
+to `retries` (3) times, as MAVSDK does. The outcome is *accepted*, *rejected* (any other MAV_RESULT;
+IN_PROGRESS only extends the wait), *timed out*, or *unsent* (no way to reach the robot).
+
+Everything the bridge sends goes through `Sender`: MAVLink2 from its own system id (default 250/190,
+not QGC's 255 nor MAVSDK's 245), signed when a key is set (SHA-256 of a passphrase, or 64 hex digits,
+as MAVProxy takes it), and reported to `on_tx` as a RawChunk so the recorder logs `/mavlink/tx`.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from bridge.decode import MSG_IDS, Frame
+from bridge.frames import RawChunk
+from bridge.links import LinkSet
+
+log = logging.getLogger(__name__)
+
+_COMMAND_ACK = MSG_IDS["COMMAND_ACK"]
+_SIGNING_EPOCH_UNIX = 1420070400  # signing timestamps: 10 µs units since 2015-01-01
+NAN = float("nan")
+
+ACTIONS = ("hold", "rtl", "land", "resume")
+ALIASES = {"return": "rtl", "return-to-launch": "rtl", "mission": "resume", "loiter": "hold"}
+
+_PX4 = {  # action -> (command, p1, p2, p3)
+    "hold": (mav.MAV_CMD_DO_SET_MODE, 1, 4, 3),
+    "rtl": (mav.MAV_CMD_DO_SET_MODE, 1, 4, 5),
+    "land": (mav.MAV_CMD_NAV_LAND,),
+    "resume": (mav.MAV_CMD_DO_SET_MODE, 1, 4, 4),
+}
+_ARDUPILOT_MODES = {"hold": ("LOITER", "HOLD"), "rtl": ("RTL",), "resume": ("AUTO",)}
+
+
+def parse_signing_key(text: str) -> bytes:
+    """A 32-byte key from 64 hex digits, else from a passphrase (SHA-256, as MAVProxy does)."""
+    text = text.strip()
+    if not text:
+        raise ValueError("empty signing key")
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    return hashlib.sha256(text.encode()).digest()
+
+
+def encode_action(action: str, autopilot: int | None, mav_type: int | None) -> tuple[int, list[float]]:
+    """(command id, 7 params) for an action on a robot's autopilot. ValueError if it has no encoding."""
+    action = ALIASES.get(action, action)
+    if action not in _PX4:
+        raise ValueError(f"unknown action {action!r}: expected one of {', '.join(ACTIONS)}")
+    if autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        if action == "land":
+            return mav.MAV_CMD_NAV_LAND, [0.0] * 7
+        by_name = {name: num for num, name in (mavutil.mode_mapping_bynumber(mav_type) or {}).items()}
+        number = next((by_name[n] for n in _ARDUPILOT_MODES[action] if n in by_name), None)
+        if number is None:
+            raise ValueError(f"no {action} mode for ArduPilot vehicle type {mav_type}")
+        return mav.MAV_CMD_DO_SET_MODE, [1.0, float(number)] + [0.0] * 5
+    command, *given = _PX4[action]
+    return command, [float(p) for p in given] + [NAN] * (7 - len(given))
+
+
+# ---------------------------------------------------------------- sending
+
+class Sender:
+    """Encodes the bridge's own messages, signs them if asked, sends them, reports them."""
+
+    def __init__(self, links: LinkSet, source_system: int = 250, source_component: int = 190,
+                 signing_key: bytes | None = None, on_tx: Callable[[RawChunk], None] | None = None):
+        self.links = links
+        self.on_tx = on_tx
+        self.mav = mav.MAVLink(None, source_system, source_component)
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("a signing key must be 32 bytes")
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+        self._lock = threading.Lock()
+        self.sent = 0
+        self.failed = 0
+
+    @property
+    def sysid(self) -> int:
+        return self.mav.srcSystem
+
+    def send(self, link_name: str, msg, sysid: int | None = None) -> bool:
+        """Pack a pymavlink message and send it on a link (to `sysid`'s peer on a shared port)."""
+        with self._lock:
+            if self.mav.signing.sign_outgoing:
+                now = int((time.time() - _SIGNING_EPOCH_UNIX) * 100_000)
+                self.mav.signing.timestamp = max(self.mav.signing.timestamp, now)
+            data = msg.pack(self.mav)
+        ok = self.links.send(link_name, data, sysid)
+        if ok:
+            self.sent += 1
+            if self.on_tx is not None:
+                self.on_tx(RawChunk(link_name, time.time_ns(), data, tx=True))
+        else:
+            self.failed += 1
+        return ok
+
+
+# ---------------------------------------------------------------- commands
+
+@dataclass
+class CommandResult:
+    sysid: int
+    action: str
+    command: int
+    outcome: str  # "accepted" | "rejected" | "timed_out" | "unsent"
+    result: str | None = None  # MAV_RESULT name from the ACK
+    attempts: int = 0
+    elapsed_s: float = 0.0
+
+    @property
+    def accepted(self) -> bool:
+        return self.outcome == "accepted"
+
+    def __str__(self) -> str:
+        why = f" ({self.result})" if self.result else ""
+        return (f"uav{self.sysid} {self.action}: {self.outcome.replace('_', ' ')}{why} after "
+                f"{self.attempts} attempt(s), {self.elapsed_s:.2f} s")
+
+
+@dataclass
+class _Pending:
+    sysid: int
+    action: str
+    command: int
+    params: list[float]
+    link: str
+    started: float
+    deadline: float
+    attempts: int = 1
+    result: CommandResult | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+class Guidance:
+    """Sends guidance to robots and matches their ACKs. Add it to `Ingest.listeners` (it reads
+    COMMAND_ACK in `on_frame`); `robots` is `Ingest.robots` (for each robot's link and autopilot)."""
+
+    def __init__(self, sender: Sender, robots: dict, timeout_s: float = 0.5, retries: int = 3):
+        self.sender = sender
+        self.robots = robots
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._pending: dict[tuple[int, int], _Pending] = {}
+        self._lock = threading.Lock()
+        self.results: list[CommandResult] = []  # most recent last, bounded
+        self.stray_acks = 0  # ACKs for nothing we sent
+
+    def start(self, sysid: int, action: str) -> _Pending:
+        """Send a command and return at once; `poll` retries, `on_frame` completes it."""
+        robot = self.robots.get(sysid)
+        now = time.monotonic()
+        command, params = encode_action(action, getattr(robot, "mav_autopilot", None),
+                                        getattr(robot, "mav_type", None))
+        action = ALIASES.get(action, action)
+        link = robot.link.last_link if robot is not None else ""
+        p = _Pending(sysid, action, command, params, link, now, now + self.timeout_s)
+        if not link or not self._send(p):
+            self._finish(p, "unsent", None, now)
+            return p
+        with self._lock:
+            previous = self._pending.get((sysid, command))
+            if previous is not None:  # a newer command supersedes it
+                self._finish(previous, "timed_out", None, now)
+            self._pending[(sysid, command)] = p
+        return p
+
+    def command(self, sysid: int, action: str, pump: Callable[[float], None] | None = None) -> CommandResult:
+        """Send and wait for the outcome. Another thread must feed the Ingest meanwhile, or pass
+        `pump(timeout)`, which this calls to read links and feed it (single-threaded use)."""
+        p = self.start(sysid, action)
+        while not p.done.is_set():
+            wait = max(0.0, min(p.deadline - time.monotonic(), self.timeout_s))
+            if pump is not None:
+                pump(wait)
+            else:
+                p.done.wait(wait)
+            self.poll()
+        return p.result
+
+    def poll(self, now: float | None = None) -> None:
+        """Resend commands whose ACK is late; give up on those out of retries."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            late = [p for p in self._pending.values() if now >= p.deadline]
+        for p in late:
+            if p.attempts > self.retries:
+                self._finish(p, "timed_out", None, now)
+            else:
+                p.attempts += 1
+                p.deadline = now + self.timeout_s
+                log.info("uav%d %s: no ACK, attempt %d", p.sysid, p.action, p.attempts)
+                if not self._send(p):
+                    self._finish(p, "unsent", None, now)
+
+    def on_frame(self, chunk: RawChunk, frame: Frame) -> None:
+        if frame.msgid != _COMMAND_ACK or frame.compid != 1:
+            return
+        ack = frame.msg
+        if ack.target_system not in (0, self.sender.sysid):
+            return
+        with self._lock:
+            p = self._pending.get((frame.sysid, ack.command))
+        if p is None:
+            self.stray_acks += 1
+            return
+        now = time.monotonic()
+        if ack.result == mav.MAV_RESULT_IN_PROGRESS:
+            p.deadline = now + self.timeout_s
+            return
+        name = mav.enums["MAV_RESULT"][ack.result].name if ack.result in mav.enums["MAV_RESULT"] \
+            else str(ack.result)
+        self._finish(p, "accepted" if ack.result == mav.MAV_RESULT_ACCEPTED else "rejected", name, now)
+
+    def request_params(self, sysid: int, names: tuple[str, ...] = ("FORM_SLOT_N", "FORM_SLOT_E")) -> int:
+        """Ask a robot for parameters (the formation slot, by default); the PARAM_VALUE replies
+        update its state. Returns how many requests left."""
+        robot = self.robots.get(sysid)
+        if robot is None or not robot.link.last_link:
+            return 0
+        return sum(self.sender.send(robot.link.last_link,
+                                    mav.MAVLink_param_request_read_message(sysid, 1, name.encode(), -1), sysid)
+                   for name in names)
+
+    # ---- internals
+
+    def _send(self, p: _Pending) -> bool:
+        msg = mav.MAVLink_command_long_message(p.sysid, 1, p.command, p.attempts - 1, *p.params)
+        return self.sender.send(p.link, msg, p.sysid)
+
+    def _finish(self, p: _Pending, outcome: str, result: str | None, now: float) -> None:
+        with self._lock:
+            if self._pending.get((p.sysid, p.command)) is p:
+                del self._pending[(p.sysid, p.command)]
+            if p.done.is_set():
+                return
+            p.result = CommandResult(p.sysid, p.action, p.command, outcome, result, p.attempts,
+                                     now - p.started)
+            self.results.append(p.result)
+            del self.results[:-100]
+            p.done.set()
+        level = logging.INFO if outcome == "accepted" else logging.WARNING
+        log.log(level, "%s", p.result)
