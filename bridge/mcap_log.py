@@ -420,7 +420,7 @@ def _check_magic(path: Path) -> None:
 
 def read_chunks(path: str | Path) -> Iterator[RawChunk]:
     """An MCAP file's raw MAVLink chunks (rx and tx) in file order; see McapRawReader."""
-    return iter(McapRawReader(path))
+    yield from McapRawReader(path)  # a generator: the file is opened on the first next()
 
 
 # --------------------------------------------------------------------------------------------------

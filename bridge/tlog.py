@@ -137,7 +137,7 @@ class TlogReader:
 
 def read_chunks(path: str | Path) -> Iterator[RawChunk]:
     """A tlog's frames as RawChunks, in file order (see TlogReader for the counts)."""
-    return iter(TlogReader(Path(path)))
+    yield from TlogReader(path)  # a generator: the file is opened on the first next()
 
 
 class TlogWriter:
