@@ -1,0 +1,116 @@
+"""`trust-monitor bench`: reproduce the paper's experiments with simulated operators.
+
+Runs = participants × seeds; each run trains every arm on the same data (see experiments.py). Runs go
+to a pool of worker processes (one torch thread each: tiny networks are fastest that way). Writes
+results.md and PNG plots to --out (default logs/bench_<timestamp>/).
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+QUICK = {"runs": 4, "test_size": 500, "simulations": 300, "curve_sizes": (20, 40, 60), "timing_repeats": 3}
+FULL = {"runs": 30, "test_size": 1000, "simulations": 2000, "curve_sizes": tuple(range(20, 101, 10)),
+        "timing_repeats": 7}
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__.split("\n\n")[0] + " " + __doc__.split("\n\n")[1].replace("\n", " ")
+    parser.add_argument("--quick", action="store_true",
+                        help="CI-sized run: 4 runs, 500 test items, 300 KS simulations, short curves (< 2 min)")
+    parser.add_argument("--out", type=Path, help="results folder (default: logs/bench_<timestamp>)")
+    parser.add_argument("--runs", type=_positive,
+                        help=f"runs per setting, participant × seed (default {FULL['runs']}; {QUICK['runs']} with --quick)")
+    parser.add_argument("--participants", type=_positive, default=10,
+                        help="simulated participants; run r uses participant r %% P and seed S + r // P (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    parser.add_argument("--jobs", type=_positive, default=min(2, os.cpu_count() or 1),
+                        help="worker processes (default: 2, or 1 on a single core)")
+    parser.add_argument("--test-size", type=_positive,
+                        help=f"test items per test set (default {FULL['test_size']}; {QUICK['test_size']} with --quick)")
+    parser.add_argument("--simulations", type=_positive,
+                        help=f"Monte-Carlo samples per 2-D KS test (default {FULL['simulations']}; "
+                             f"{QUICK['simulations']} with --quick)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from trust_monitor.bench import experiments, report, timing
+
+    preset = QUICK if args.quick else FULL
+    runs = args.runs or preset["runs"]
+    out = args.out or Path("logs") / time.strftime("bench_%Y%m%d-%H%M%S")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"bench: cannot create the results folder {out}: {err.strerror}", file=sys.stderr)
+        return 1
+    specs = [experiments.RunSpec(participant=r % args.participants, seed=args.seed + r // args.participants,
+                                 n_participants=args.participants,
+                                 test_size=args.test_size or preset["test_size"],
+                                 simulations=args.simulations or preset["simulations"],
+                                 curve_sizes=preset["curve_sizes"], keep_points=(r == 0))
+             for r in range(runs)]
+    load_before, started = os.getloadavg()[0], time.perf_counter()
+    outs = _run_all(specs, args.jobs, experiments.run)
+    wall = time.perf_counter() - started
+    timings = timing.measure(preset["timing_repeats"], seed=args.seed)
+    seeds = sorted({s.seed for s in specs})
+    description = [
+        f"Settings: {'--quick, ' if args.quick else ''}--runs {runs} --participants {args.participants} "
+        f"--seed {args.seed} --jobs {args.jobs}.",
+        f"Runs per setting: {runs} ({min(runs, args.participants)} simulated participants × seeds "
+        f"{seeds[0]}..{seeds[-1]}); test sets of {specs[0].test_size} ratings (raw and box) and "
+        f"{specs[0].test_size} pairs; {specs[0].simulations} Monte-Carlo samples per 2-D KS test.",
+        f"Wall time of the runs: {wall:.0f} s on {args.jobs} worker process(es), 1 torch thread each; "
+        f"load average {load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end "
+        f"(the machine is shared, so times are noisy).",
+    ]
+    files = report.write(report.Results.gather(outs, description, timings), out)
+    print(f"bench: {runs} runs in {wall:.0f} s; wrote {', '.join(str(f) for f in files)}")
+    return 0
+
+
+def _run_all(specs: list, jobs: int, fn) -> list[dict]:
+    """fn over specs with a progress bar on stderr, in run order; in-process when jobs == 1."""
+    bar = tqdm(total=len(specs), desc="bench", unit="run", file=sys.stderr, mininterval=1.0)
+    try:
+        if jobs == 1:
+            outs = []
+            for spec in specs:
+                outs.append(fn(spec))
+                bar.update()
+            return outs
+        with multiprocessing.get_context("spawn").Pool(min(jobs, len(specs)), initializer=_worker_init) as pool:
+            indexed = {}
+            for i, out in pool.imap_unordered(_indexed, [(i, fn, s) for i, s in enumerate(specs)]):
+                indexed[i] = out
+                bar.update()
+            return [indexed[i] for i in range(len(specs))]
+    finally:
+        bar.close()
+
+
+def _indexed(job):
+    i, fn, spec = job
+    return i, fn(spec)
+
+
+def _worker_init() -> None:
+    import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it ends the pool
+    torch.set_num_threads(1)
