@@ -29,7 +29,10 @@ from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.frames import RawChunk
+from bridge.ingest import Ingest, IngestConfig
 from bridge.mcap_log import RX_TOPIC, McapRawReader, Recorder, RecorderConfig
+from bridge.replay import replay
+from bridge.state import RobotState
 
 START_NS = 1_760_000_000_000_000_000
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
@@ -41,11 +44,13 @@ SCHEDULE = {"GLOBAL_POSITION_INT": 1, "LOCAL_POSITION_NED": 1, "ATTITUDE": 1, "V
             "EXTENDED_SYS_STATE": 10, "SYSTEM_TIME": 10, "HOME_POSITION": 50}
 
 
-def synthetic_team(vehicles: int = 6, duration_s: float = 3600.0, start_ns: int = START_NS) -> Iterator[RawChunk]:
+def synthetic_team(vehicles: int = 6, duration_s: float = 3600.0, start_ns: int = START_NS,
+                   bundle: bool = True) -> Iterator[RawChunk]:
     """Telemetry of a team flying a circle in formation, as the bridge would receive it.
 
     Vehicle i (sysid i+1) booted i*7.3 s before the start and sends on its own link
-    `udpin:127.0.0.1:{14540+i}`; frames come in time order across the team.
+    `udpin:127.0.0.1:{14540+i}`, in time order across the team. With `bundle` a vehicle's frames of
+    one 0.1 s tick share a datagram (as PX4 and the fake SITL send them), else one frame each.
     """
     mavs = [mavlink2.MAVLink(None, srcSystem=i + 1, srcComponent=1) for i in range(vehicles)]
     boot_ms = [int(i * 7300) for i in range(vehicles)]
@@ -59,14 +64,17 @@ def synthetic_team(vehicles: int = 6, duration_s: float = 3600.0, start_ns: int 
         cn, ce = radius * math.sin(ang), radius * (1 - math.cos(ang))
         vn, ve = speed * math.cos(ang), speed * math.sin(ang)
         yaw = math.atan2(ve, vn) % (2 * math.pi)
+        due = [name for name, period in SCHEDULE.items() if tick % period == 0]
         for i, mav in enumerate(mavs):
             n, e, d = cn + slots[i][0], ce + slots[i][1], -50.0
             ms = boot_ms[i] + tick * 100
-            due = [name for name, period in SCHEDULE.items() if tick % period == 0]
-            for k, name in enumerate(due):
-                msg = _encode(mav, name, ms, n, e, d, vn, ve, yaw, t, m_per_deg_lon)
-                recv = start_ns + tick * 100_000_000 + i * 997_000 + k * 20_000
-                yield RawChunk(f"udpin:127.0.0.1:{14540 + i}", recv, msg.pack(mav))
+            frames = [_encode(mav, name, ms, n, e, d, vn, ve, yaw, t, m_per_deg_lon).pack(mav) for name in due]
+            link, recv = f"udpin:127.0.0.1:{14540 + i}", start_ns + tick * 100_000_000 + i * 997_000
+            if bundle:
+                yield RawChunk(link, recv, b"".join(frames))
+            else:
+                for k, frame in enumerate(frames):
+                    yield RawChunk(link, recv + k * 20_000, frame)
 
 
 def _encode(mav, name: str, ms: int, n: float, e: float, d: float, vn: float, ve: float, yaw: float,
@@ -101,9 +109,9 @@ def _encode(mav, name: str, ms: int, n: float, e: float, d: float, vn: float, ve
     raise ValueError(name)
 
 
-def write_recording(path: Path, vehicles: int, duration_s: float) -> tuple[int, float]:
-    """Record the synthetic team to `path`; returns (messages, µs per write_raw call)."""
-    chunks = list(synthetic_team(vehicles, duration_s))
+def write_recording(path: Path, vehicles: int, duration_s: float, bundle: bool = True) -> tuple[int, float]:
+    """Record the synthetic team to `path`; returns (raw messages, µs per write_raw call)."""
+    chunks = list(synthetic_team(vehicles, duration_s, bundle=bundle))
     with Recorder(path, RecorderConfig(flush_s=3600.0)) as rec:  # chunks close on size, as live
         t0 = time.perf_counter()
         for chunk in chunks:
@@ -116,7 +124,7 @@ def write_recording(path: Path, vehicles: int, duration_s: float) -> tuple[int, 
 
 
 def bare_read_parse(path: Path) -> int:
-    """mcap library reader + pymavlink parse_buffer per raw message; returns messages parsed."""
+    """mcap library reader + pymavlink parse_buffer per raw message; returns frames parsed."""
     parsers: dict[int, mavlink2.MAVLink] = {}
     n = 0
     with open(path, "rb") as f:
@@ -130,20 +138,21 @@ def bare_read_parse(path: Path) -> int:
 
 
 def bare_read(path: Path) -> int:
+    """mcap library reader alone; returns raw messages (chunks) read."""
     with open(path, "rb") as f:
         return sum(1 for _ in make_reader(f).iter_messages(topics=[RX_TOPIC]))
 
 
 def raw_walk(path: Path) -> int:
+    """The bridge's record walker alone; returns raw messages (chunks) read."""
     return sum(1 for _ in McapRawReader(path))
 
 
 def bridge_replay(path: Path) -> int:
-    from bridge.ingest import Ingest, IngestConfig
-    from bridge.replay import replay
-
+    """replay() through a fresh Ingest; returns frames decoded."""
     ingest = Ingest(IngestConfig())
-    return replay(path, ingest).rx_chunks
+    replay(path, ingest)
+    return ingest.stats.frames
 
 
 def timed(fn: Callable[[Path], int], path: Path) -> tuple[float, int]:
@@ -154,19 +163,26 @@ def timed(fn: Callable[[Path], int], path: Path) -> tuple[float, int]:
 
 def write_costs(samples: int = 20_000) -> dict[str, float]:
     """µs per message for each kind of write, into a temporary file."""
-    chunks = list(synthetic_team(6, samples / 250))[:samples]
+    chunks = list(synthetic_team(6, samples / 60))[:samples]
     doc = {"sysid": 1, "trust": 0.25, "level": 0.0, "features": {"avg_speed": 7.9, "formation_error": 1.2,
                                                                  "heading_variance": 0.01}, "t": 1.0}
-    with tempfile.TemporaryDirectory() as tmp, Recorder(Path(tmp) / "w.mcap") as rec:
+    state = RobotState(1, lat=HOME[0], lon=HOME[1], alt=HOME[2], vehicle_type="QUADROTOR", mode="Mission")
+    clock = iter(range(START_NS, START_NS + samples * 10**9 + 1, 10**9)).__next__
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp, Recorder(Path(tmp) / "w.mcap", clock=clock) as rec:
         t0 = time.perf_counter()
         for chunk in chunks:
             rec.write_raw(chunk)
-        raw = (time.perf_counter() - t0) / len(chunks) * 1e6
+        out["raw datagram (write_raw)"] = (time.perf_counter() - t0) / len(chunks) * 1e6
         t0 = time.perf_counter()
         for i in range(samples):
             rec.write("/uav1/trust", doc, START_NS + i)
-        js = (time.perf_counter() - t0) / samples * 1e6
-    return {"raw frame (write_raw)": raw, "small JSON message (write)": js}
+        out["small JSON message (write)"] = (time.perf_counter() - t0) / samples * 1e6
+        t0 = time.perf_counter()
+        for _ in range(samples):  # the clock moves 1 s a call: none is decimated away
+            rec.on_state(1, state)
+        out["robot state: JSON + LocationFix"] = (time.perf_counter() - t0) / samples * 1e6
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vehicles", type=int, default=6)
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of each path (median reported)")
     parser.add_argument("--keep", type=Path, help="write the recording here (and reuse it if it exists)")
+    parser.add_argument("--unbundled", action="store_true",
+                        help="one frame per datagram (default: a vehicle's frames of a tick share one, as PX4's do)")
     args = parser.parse_args(argv)
     if args.minutes <= 0 or args.vehicles <= 0 or args.repeats <= 0:
         parser.error("--minutes, --vehicles and --repeats must be positive")
@@ -184,9 +202,9 @@ def main(argv: list[str] | None = None) -> int:
         duration_s = args.minutes * 60
         if not path.exists():
             t0 = time.perf_counter()
-            n, per_msg = write_recording(path, args.vehicles, duration_s)
-            print(f"synthesised {n} frames ({args.vehicles} vehicles, {args.minutes:g} min) in "
-                  f"{time.perf_counter() - t0:.1f} s; recording cost {per_msg:.2f} µs per raw frame; "
+            n, per_msg = write_recording(path, args.vehicles, duration_s, bundle=not args.unbundled)
+            print(f"synthesised {n} datagrams ({args.vehicles} vehicles, {args.minutes:g} min) in "
+                  f"{time.perf_counter() - t0:.1f} s; recording cost {per_msg:.2f} µs per datagram; "
                   f"{path.stat().st_size / 1e6:.1f} MB")
         paths = {"bare read + pymavlink parse": bare_read_parse, "bridge replay (Ingest)": bridge_replay,
                  "mcap library read only": bare_read, "bridge raw reader only": raw_walk}
@@ -198,11 +216,13 @@ def main(argv: list[str] | None = None) -> int:
                 runs[name].append(dt)
 
     med = {name: statistics.median(v) for name, v in runs.items()}
-    frames = counts["bridge raw reader only"]
-    print(f"\nreplay of {duration_s / 3600:g} h x {args.vehicles} vehicles ({frames} frames), "
-          f"median of {args.repeats} (wall clock; machine shared, see load):")
+    frames = counts["bare read + pymavlink parse"]
+    print(f"\nreplay of {duration_s / 3600:g} h x {args.vehicles} vehicles ({counts['bridge raw reader only']} "
+          f"datagrams, {frames} frames), median of {args.repeats} runs, wall clock:")
     for name, dt in med.items():
-        print(f"  {name:30s} {dt:7.2f} s  {frames / dt / 1e3:7.1f} k msg/s  {duration_s / dt:7.0f}x real time")
+        print(f"  {name:30s} {dt:7.2f} s  {frames / dt / 1e3:7.1f} k frames/s  {duration_s / dt:7.0f}x real time")
+    if counts["bridge replay (Ingest)"] != frames:
+        print(f"  (the bridge decoded {counts['bridge replay (Ingest)']} frames, pymavlink {frames})")
     ratio = med["bridge replay (Ingest)"] / med["bare read + pymavlink parse"]
     speed = duration_s / med["bridge replay (Ingest)"]
     print(f"  replay / bare = {ratio:.2f} (target <= 1.5); replay speed {speed:.0f}x real time (target >= 200)")

@@ -1,0 +1,184 @@
+"""`trust-monitor record [--connect URL ...] [--duration S] [--out FILE]`: MAVLink to an MCAP file.
+
+The bridge alone, no trust: every frame received is recorded exactly as it arrived (/mavlink/rx,
+one channel per link), and the robots' state and position (/uav{N}/state, /uav{N}/location, a few
+times a second each) as the bridge's ingest sees them, so Foxglove shows the team on a map.
+
+Without --connect it starts the bundled fake SITL (`python -m sitl_fake.cli`) on free loopback ports
+and records its API streams. Ctrl-C (or SIGTERM, or the end of --duration) stops the recording and
+finishes the file; a recorder killed harder loses at most the last half second
+(`trust-monitor recover` rebuilds the file; replay and inspect read it as it is).
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from bridge.commands import UsageError, command
+from bridge.ingest import Ingest, IngestConfig
+from bridge.links import Link, LinkError, LinkSet, open_link
+from bridge.mcap_log import Recorder, default_log_path
+
+_STATUS_EVERY_S = 5.0
+_PORT_TRIES = 20
+_SITL_PORT_SLOTS = 10  # the fake SITL's vehicles above 9 share the 10th API port (as PX4's do)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--connect", action="append", metavar="URL", default=[],
+                        help="a mavutil connection string (udpin:0.0.0.0:14540, tcp:HOST:PORT, a serial "
+                             "device, a .tlog/.mcap file); repeat for several links. Default: the fake SITL")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    parser.add_argument("--out", type=Path, metavar="FILE", help="MCAP file to write (default: logs/run-<time>.mcap)")
+    sitl = parser.add_argument_group("bundled fake SITL (only without --connect)")
+    sitl.add_argument("--vehicles", type=int, default=6, help="vehicles to simulate (default %(default)s)")
+    sitl.add_argument("--speedup", type=float, default=1.0, help="simulation speed, x real time (default %(default)s)")
+    sitl.add_argument("--seed", type=int, default=0, help="scenario seed (default %(default)s)")
+
+
+@dataclass
+class RecordSummary:
+    chunks: int = 0
+    seconds: float = 0.0
+    stopped_by: str = "end"  # "end" | "duration" | "interrupt"
+
+
+def record_links(links: LinkSet, ingest: Ingest, recorder: Recorder, *, duration_s: float | None = None,
+                 stop: threading.Event | None = None, status=None) -> RecordSummary:
+    """The live loop: every chunk from the links is recorded, then fed to the ingest (whose listeners,
+    the recorder among them, see the states). Ends at `duration_s`, when `stop` is set, when every
+    link is an exhausted recording, or on KeyboardInterrupt."""
+    summary = RecordSummary()
+    t0 = time.monotonic()
+    next_status = t0 + _STATUS_EVERY_S
+    try:
+        while not (stop is not None and stop.is_set()):
+            now = time.monotonic()
+            if duration_s is not None and now - t0 >= duration_s:
+                summary.stopped_by = "duration"
+                break
+            if links.exhausted:
+                break
+            chunks = links.read(0.1)
+            for chunk in chunks:
+                recorder.write_raw(chunk)
+                ingest.feed(chunk)
+            summary.chunks += len(chunks)
+            if not chunks:
+                ingest.tick(time.time_ns())  # silent links still go stale
+            if status is not None and now >= next_status:
+                next_status = now + _STATUS_EVERY_S
+                status(now - t0, summary, ingest)
+    except KeyboardInterrupt:
+        summary.stopped_by = "interrupt"
+    summary.seconds = time.monotonic() - t0
+    return summary
+
+
+def open_port_block(n: int, host: str = "127.0.0.1") -> tuple[int, list[Link]]:
+    """Listen on n consecutive free UDP ports; returns (first port, links). Binding them is the test
+    of freedom, so no other process can take one between the choice and the use."""
+    for _ in range(_PORT_TRIES):
+        probe = open_link(f"udpin:{host}:0")
+        base = probe.local_port
+        probe.close()
+        links: list[Link] = []
+        try:
+            for i in range(n):
+                links.append(open_link(f"udpin:{host}:{base + i}"))
+            return base, links
+        except LinkError:
+            for link in links:
+                link.close()
+    raise LinkError(f"no block of {n} free UDP ports found on {host}")
+
+
+def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int) -> subprocess.Popen:
+    """The bundled fake SITL as a child process that dies with us (Linux: PR_SET_PDEATHSIG)."""
+    cmd = [sys.executable, "-m", "sitl_fake.cli", "--vehicles", str(vehicles), "--speedup", str(speedup),
+           "--seed", str(seed), "--host", "127.0.0.1", "--api-port", str(api_port), "--no-gcs-stream",
+           "--bind-api", "0", "--bind-gcs", "0"]
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+
+
+def _die_with_parent() -> None:
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: the child is stopped in `finally` instead
+
+
+def _stop_child(child: subprocess.Popen) -> None:
+    if child.poll() is None:
+        child.terminate()
+        try:
+            child.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def _status(elapsed: float, summary: RecordSummary, ingest: Ingest) -> None:
+    robots = ingest.robots
+    stale = sum(1 for r in robots.values() if r.link.stale)
+    print(f"  {elapsed:6.0f} s  {summary.chunks} chunks  {len(robots)} robots ({stale} stale)  "
+          f"{ingest.stats.bad_frames} bad frames", file=sys.stderr)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+@command
+def run(args: argparse.Namespace) -> int:
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError("--duration must be positive")
+    if not args.connect and (args.vehicles < 1 or args.speedup <= 0):
+        raise UsageError("--vehicles must be at least 1 and --speedup positive")
+    out = args.out or default_log_path()
+    if args.out is not None and args.out.exists():
+        raise UsageError(f"{args.out} exists; choose another --out")
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM finishes the file like Ctrl-C
+    child = None
+    links = LinkSet()
+    try:
+        if args.connect:
+            for url in args.connect:
+                links.add(open_link(url))
+        else:
+            base, opened = open_port_block(min(args.vehicles, _SITL_PORT_SLOTS))
+            for link in opened:
+                links.add(link)
+            child = start_fake_sitl(args.vehicles, args.speedup, args.seed, base)
+        ingest = Ingest(IngestConfig())
+        meta = {"links": " ".join(links.links), "command": " ".join(sys.argv),
+                "source": "fake SITL" if child else "connect"}
+        out.parent.mkdir(parents=True, exist_ok=True)
+        print(f"recording {', '.join(links.links)} to {out} (Ctrl-C to stop)", file=sys.stderr)
+        with Recorder(out, metadata=meta) as recorder:
+            ingest.listeners.append(recorder)
+            summary = record_links(links, ingest, recorder, duration_s=args.duration, status=_status)
+            counts = recorder.message_counts()
+        if child is not None and child.poll() not in (None, 0) and summary.stopped_by != "interrupt":
+            print(f"warning: the fake SITL exited with status {child.returncode}", file=sys.stderr)
+    except LinkError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if child is not None:
+            _stop_child(child)
+        links.close()
+    robots = ", ".join(f"uav{s}" for s in sorted(ingest.robots)) or "no robots"
+    print(f"{out}: {counts.get('/mavlink/rx', 0)} chunks in {summary.seconds:.1f} s ({robots}; "
+          f"{ingest.stats.bad_frames} bad frames); stopped by {summary.stopped_by}", file=sys.stderr)
+    return 0
