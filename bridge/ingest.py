@@ -46,6 +46,24 @@ _CHECK_EVERY_NS = 100_000_000  # stale and conflict checks, receive time
 _HOOKS = ("on_frame", "on_state", "on_window", "on_robot")
 
 
+class Listeners(list):
+    """A list that notes when it changes, so Ingest binds the listeners' hooks once, not per chunk."""
+
+    changed = True
+
+    def _touch(name):
+        def method(self, *args):
+            self.changed = True
+            return getattr(list, name)(self, *args)
+        method.__name__ = name
+        return method
+
+    for _name in ("append", "extend", "insert", "remove", "pop", "clear", "__setitem__", "__delitem__",
+                  "__iadd__"):
+        locals()[_name] = _touch(_name)
+    del _name, _touch
+
+
 @dataclass(frozen=True)
 class IngestConfig:
     window_s: float = 10.0
@@ -129,7 +147,7 @@ class Ingest:
 
     def __init__(self, config: IngestConfig = IngestConfig()):
         self.config = config
-        self.listeners: list = []
+        self.listeners = Listeners()
         self.robots: dict[int, RobotState] = {}
         self.others: dict[tuple[int, int], ComponentInfo] = {}
         self._stats = IngestStats()
@@ -144,8 +162,8 @@ class Ingest:
         self._evidence: dict[int, deque] = {}  # sysid -> recv_ns of recent duplicate-id evidence
         self._live: set[int] = set()  # robots that hold the team's windows: not stale, no conflict
         self._parsers: dict[str, FrameParser] = {}
+        self._streams = self.health.streams
         self._hooks: dict[str, list] = {h: [] for h in _HOOKS}
-        self._hook_key: tuple = ()
         self._now_ns = 0
         self._next_check_ns = 0
         self._due = False
@@ -159,7 +177,7 @@ class Ingest:
             self._stats.tx_chunks += 1
             return
         self._stats.chunks += 1
-        if self._hook_key != tuple(map(id, self.listeners)):
+        if self.listeners.changed:
             self._bind_listeners()
         if chunk.recv_ns > self._now_ns:
             self._now_ns = chunk.recv_ns
@@ -211,7 +229,9 @@ class Ingest:
         if sysid == 0:
             self._stats.sysid0 += 1
             return
-        lost = self.health.stream(chunk.link, sysid, f.compid).frame(f.seq)
+        key = (chunk.link, sysid, f.compid)
+        stream = self._streams.get(key) or self.health.stream(*key)
+        lost = stream.frame(f.seq)
         msg = f.msg
         robot = self.robots.get(sysid) if f.compid == 1 else None
         if robot is None:
@@ -391,7 +411,7 @@ class Ingest:
     def _bind_listeners(self) -> None:
         self._hooks = {h: [getattr(x, h) for x in self.listeners if callable(getattr(x, h, None))]
                        for h in _HOOKS}
-        self._hook_key = tuple(map(id, self.listeners))
+        self.listeners.changed = False
 
     def _add_parser(self, link: str) -> FrameParser:
         parser = self._parsers[link] = FrameParser(datagram=link.startswith("udp"),

@@ -197,7 +197,8 @@ def _finite(obj):
 # ---------------------------------------------------------------- updates, one function per message
 
 def _finite_all(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    # one NaN or inf makes the sum non-finite (so would an overflow, which is no valid value either)
+    return math.isfinite(sum(values))
 
 
 def _heartbeat(s: RobotState, m, frame: TeamFrame) -> int:

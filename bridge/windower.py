@@ -20,7 +20,6 @@ Rules, all on team time (bridge/timebase.py), never on the wall clock:
 from __future__ import annotations
 
 import math
-from bisect import bisect_left
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
@@ -45,25 +44,65 @@ class WindowConfig:
 
 
 class Track:
-    """One robot's samples, strictly increasing in time, and its next window end (grid index)."""
+    """One robot's samples, strictly increasing in time, in a numpy ring that compacts or grows
+    when full; column 0 is team time, then COLUMNS. `k`: the next window ends at k * hop_s."""
 
-    __slots__ = ("t", "rows", "k", "latest")
+    __slots__ = ("buf", "lo", "hi", "k", "latest")
 
-    def __init__(self) -> None:
-        self.t: list[float] = []
-        self.rows: list[tuple] = []
-        self.k: int | None = None  # next window ends at k * hop_s; None until a sample starts one
+    def __init__(self, capacity: int = 256):
+        self.buf = np.empty((capacity, 1 + len(COLUMNS)))
+        self.lo = self.hi = 0  # live samples are buf[lo:hi]
+        self.k: int | None = None  # None until a sample starts a window
         self.latest = -math.inf
 
+    def __len__(self) -> int:
+        return self.hi - self.lo
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.buf[self.lo : self.hi, 0]
+
+    def append(self, t: float, row: tuple, max_samples: int) -> int:
+        """Add a sample; returns how many old samples the max_samples cap pushed out."""
+        dropped = 0
+        if self.hi == len(self.buf):
+            dropped = self._make_room(max_samples)
+        self.buf[self.hi] = (t, *row)
+        self.hi += 1
+        self.latest = t
+        return dropped
+
+    def _make_room(self, max_samples: int) -> int:
+        live = self.hi - self.lo
+        dropped = 0
+        if live >= 0.75 * len(self.buf):
+            if len(self.buf) < max_samples:
+                grown = np.empty((min(2 * len(self.buf), max_samples), self.buf.shape[1]))
+                grown[:live] = self.buf[self.lo : self.hi]
+                self.buf, self.lo, self.hi = grown, 0, live
+                return 0
+            dropped = len(self.buf) // 4
+            self.lo += dropped
+            live -= dropped
+        self.buf[:live] = self.buf[self.lo : self.hi]
+        self.lo, self.hi = 0, live
+        return dropped
+
     def span(self, t0: float, t1: float) -> tuple[int, int]:
-        """Index range of the samples with t0 <= t < t1."""
-        return bisect_left(self.t, t0), bisect_left(self.t, t1)
+        """Buffer index range of the samples with t0 <= t < t1."""
+        i0, i1 = np.searchsorted(self.t, (t0, t1))
+        return self.lo + int(i0), self.lo + int(i1)
+
+    def has_sample(self, t0: float, t1: float) -> bool:
+        i0, i1 = self.span(t0, t1)
+        return i1 > i0
+
+    def first_at_or_after(self, t0: float) -> float | None:
+        i = self.lo + int(np.searchsorted(self.t, t0))
+        return float(self.buf[i, 0]) if i < self.hi else None
 
     def drop_before(self, t0: float) -> None:
-        i = bisect_left(self.t, t0)
-        if i:
-            del self.t[:i]
-            del self.rows[:i]
+        self.lo += int(np.searchsorted(self.t, t0))
 
 
 class Windower:
@@ -89,13 +128,7 @@ class Windower:
         if t <= tr.latest:
             self.out_of_order += 1
             return False
-        tr.t.append(t)
-        tr.rows.append(row)
-        tr.latest = t
-        if len(tr.t) > self.config.max_samples:
-            cut = self.config.max_samples // 4
-            del tr.t[:cut], tr.rows[:cut]
-            self.overflow += cut
+        self.overflow += tr.append(t, row, self.config.max_samples)
         if tr.k is None:
             tr.k = self._first_k(t)
             return False
@@ -137,7 +170,7 @@ class Windower:
 
     def _limits(self, live: Collection[int], final: bool) -> dict[int, float]:
         """Team time up to which each robot's windows may be cut."""
-        limits = {s: tr.latest for s, tr in self.tracks.items() if tr.t}
+        limits = {s: tr.latest for s, tr in self.tracks.items() if len(tr)}
         if final:
             return limits
         held = {s: lim for s, lim in limits.items() if s in live}
@@ -154,13 +187,13 @@ class Windower:
         """Move a robot's cursor past window k. If the next window has no sample (a silence of about
         a window or more), start over with the first full window after the silence."""
         c = self.config
-        i = bisect_left(tr.t, (k + 1) * c.hop_s - c.window_s)
-        if i == len(tr.t):
+        t = tr.first_at_or_after((k + 1) * c.hop_s - c.window_s)
+        if t is None:
             tr.k = None  # the next sample starts one
-        elif tr.t[i] < (k + 1) * c.hop_s:
+        elif t < (k + 1) * c.hop_s:
             tr.k = k + 1
         else:
-            tr.k = self._first_k(tr.t[i])
+            tr.k = self._first_k(t)
 
     def _cut(self, k: int, group: list[int]) -> list[Window]:
         c = self.config
@@ -171,44 +204,43 @@ class Windower:
         self.skipped += len(group) - len(emit)
         if not emit:
             return []
-        team = tuple(s for s, tr in sorted(self.tracks.items()) if _has_sample(tr, t_start, t_end))
-        times = [np.array(self.tracks[s].t[slice(*spans[s])]) for s in emit]
-        union = np.concatenate(times)
-        team_pos = np.empty((len(union), len(team), 3))
+        team = tuple(s for s, tr in sorted(self.tracks.items()) if tr.has_sample(t_start, t_end))
+        rows = [self.tracks[s].buf[slice(*spans[s])].copy() for s in emit]  # (T, 1 + C) each
+        union = np.concatenate([r[:, 0] for r in rows])
+        team_pos = np.empty((3, len(team), len(union)))  # axis order for contiguous writes
         for j, s in enumerate(team):
-            team_pos[:, j, :] = self._positions_at(self.tracks[s], union, t_start, t_end)
+            self._positions_at(self.tracks[s], union, t_start, t_end, team_pos[:, j, :])
         slots = [self.slot_of(s) for s in team]
         slots_ned = None if all(x is None for x in slots) else np.array(
             [x if x is not None else (np.nan, np.nan, np.nan) for x in slots], dtype=float)
         out, at = [], 0
-        for s, t in zip(emit, times):
-            rows = np.array(self.tracks[s].rows[slice(*spans[s])], dtype=float)
+        for s, r in zip(emit, rows):
+            n = len(r)
             out.append(Window(
-                sysid=s, t_start=t_start, t_end=t_end, t=t, pos_ned=rows[:, 0:3], vel_ned=rows[:, 3:6],
-                heading=rows[:, 6], team_sysids=team, team_pos_ned=team_pos[at : at + len(t)],
-                slots_ned=slots_ned, extra={name: rows[:, i] for name, i in _EXTRA_AT.items()}))
-            at += len(t)
+                sysid=s, t_start=t_start, t_end=t_end, t=r[:, 0], pos_ned=r[:, 1:4], vel_ned=r[:, 4:7],
+                heading=r[:, 7], team_sysids=team, team_pos_ned=team_pos[:, :, at : at + n].transpose(2, 1, 0),
+                slots_ned=slots_ned, extra={name: r[:, 1 + i] for name, i in _EXTRA_AT.items()}))
+            at += n
         self.emitted += len(out)
         return out
 
-    def _positions_at(self, tr: Track, u: np.ndarray, t_start: float, t_end: float) -> np.ndarray:
-        """tr's positions (n, 3) at times u (n,), linear between samples, NaN across long gaps."""
+    def _positions_at(self, tr: Track, u: np.ndarray, t_start: float, t_end: float, out: np.ndarray) -> None:
+        """Write tr's positions at times u (n,) into out (3, n): linear between samples, NaN across
+        gaps longer than max_gap_s and outside the samples."""
         g = self.config.max_gap_s
         i0, i1 = tr.span(t_start - g, t_end + g)
-        i1 = min(i1 + 1, len(tr.t))
-        tj = np.array(tr.t[i0:i1])
+        i1 = min(i1 + 1, tr.hi)
+        tj = tr.buf[i0:i1, 0]
         if len(tj) == 0:
-            return np.full((len(u), 3), np.nan)
-        pj = np.array([r[0:3] for r in tr.rows[i0:i1]], dtype=float)
-        idx = np.searchsorted(tj, u, side="right")
-        lo = np.clip(idx - 1, 0, len(tj) - 1)
-        hi = np.clip(idx, 0, len(tj) - 1)
-        dt = tj[hi] - tj[lo]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(dt > 0, (u - tj[lo]) / dt, 0.0)
-        p = pj[lo] + w[:, None] * (pj[hi] - pj[lo])
-        p[~((u >= tj[0]) & (u <= tj[-1]) & (dt <= g))] = np.nan
-        return p
+            out[:] = np.nan
+            return
+        for c in range(3):
+            out[c] = np.interp(u, tj, tr.buf[i0:i1, 1 + c])
+        outside = (u < tj[0]) | (u > tj[-1])
+        if len(tj) > 1 and (np.diff(tj) > g).any():
+            idx = np.searchsorted(tj, u, side="right").clip(1, len(tj) - 1)
+            outside |= (tj[idx] - tj[idx - 1]) > g
+        out[:, outside] = np.nan
 
     def _trim(self) -> None:
         """Drop samples no robot's next window can use."""
@@ -220,7 +252,3 @@ class Windower:
         for tr in self.tracks.values():
             tr.drop_before(horizon)
 
-
-def _has_sample(tr: Track, t0: float, t1: float) -> bool:
-    i = bisect_left(tr.t, t0)
-    return i < len(tr.t) and tr.t[i] < t1
