@@ -16,6 +16,7 @@ import ctypes
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -106,8 +107,9 @@ def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int) -> 
     """The bundled fake SITL as a child process that dies with us (Linux: PR_SET_PDEATHSIG)."""
     cmd = [sys.executable, "-m", "sitl_fake.cli", "--vehicles", str(vehicles), "--speedup", str(speedup),
            "--seed", str(seed), "--host", "127.0.0.1", "--api-port", str(api_port), "--no-gcs-stream",
-           "--bind-api", "0", "--bind-gcs", "0"]
-    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+           "--bind-api", "0", "--bind-gcs", "0", "--no-truth", "--log-level", "WARNING"]
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=tempfile.TemporaryFile(),
+                            preexec_fn=_die_with_parent)
 
 
 def _die_with_parent() -> None:
@@ -118,13 +120,22 @@ def _die_with_parent() -> None:
 
 
 def _stop_child(child: subprocess.Popen) -> None:
-    if child.poll() is None:
+    """Stop the fake SITL; if it had died by itself, show the last line it wrote (kept until now so
+    its log does not mix with ours)."""
+    died = child.poll()
+    if died is None:
         child.terminate()
         try:
             child.wait(timeout=5)
         except subprocess.TimeoutExpired:
             child.kill()
             child.wait()
+    elif died != 0:
+        child.stderr.seek(0)
+        lines = child.stderr.read().decode(errors="replace").strip().splitlines()
+        print(f"warning: the fake SITL exited with status {died}" + (f": {lines[-1]}" if lines else ""),
+              file=sys.stderr)
+    child.stderr.close()
 
 
 def _status(elapsed: float, summary: RecordSummary, ingest: Ingest) -> None:
@@ -168,8 +179,6 @@ def run(args: argparse.Namespace) -> int:
             ingest.listeners.append(recorder)
             summary = record_links(links, ingest, recorder, duration_s=args.duration, status=_status)
             counts = recorder.message_counts()
-        if child is not None and child.poll() not in (None, 0) and summary.stopped_by != "interrupt":
-            print(f"warning: the fake SITL exited with status {child.returncode}", file=sys.stderr)
     except LinkError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
