@@ -82,5 +82,7 @@ def test_bad_options_are_refused(fitted):
         rank_candidates(m, psi, psi, 3, strategy="random")
     with pytest.raises(ValueError, match="targets"):
         rank_candidates(m, psi, psi, 3, strategy="paper", targets="middle")
+    with pytest.raises(ValueError, match="keep"):
+        rank_candidates(m, psi, psi, 3, keep=0.0)
     with pytest.raises(ValueError, match="low < high"):
         propose_queries(m, psi, HIGH, LOW, 3)

@@ -15,9 +15,11 @@ with S_C the cosine similarity to the already-labelled data Ψ^d. Two readings o
   scale, so this term drives queries towards the box's coordinate axes.
 
 ``strategy="paper"`` is that score, taken greedily: each pick joins Ψ^d before the next. The improved
-``strategy="kcenter"`` (default) keeps the more uncertain half of the candidates (near a boundary, or
+``strategy="kcenter"`` (default) keeps the most uncertain quarter of the candidates (near a boundary, or
 where ensemble members disagree) and among them picks greedily the farthest from everything labelled
-or already picked (k-center), with features scaled to the box so no unit dominates.
+or already picked (k-center), with features scaled to the box so no unit dominates. This is B-Pref's
+"k-center among the most uncertain" recipe; the quarter was chosen on seeds the benchmark does not use
+(a half or a tenth did worse there).
 
 :func:`rank_candidates` ranks given candidates (live windows); :func:`propose_queries` synthesises a
 batch inside the box by ranking a dense scrambled-Sobol sample of it (4096 points by default, about
@@ -38,17 +40,20 @@ _TARGETS = {"boundaries": BOUNDARIES, "levels": LEVELS}
 
 
 def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: str = DEFAULT_STRATEGY,
-                    lam: float = 1.0, targets: str = "boundaries") -> np.ndarray:
+                    lam: float = 1.0, targets: str = "boundaries", keep: float = 0.25) -> np.ndarray:
     """Pick up to ``n`` of the candidate rows worth asking about, best first.
 
     candidates (C, F) and labelled (N, F, may be empty) are ψ rows in the model's feature order;
     returns (min(n, C),) indices into candidates. ``lam`` and ``targets`` are the paper strategy's
-    trade-off weight and T^demarc reading (see the module docstring).
+    trade-off weight and T^demarc reading (see the module docstring); ``keep`` is the share of the
+    candidates, the most uncertain, that k-center chooses among.
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     if targets not in _TARGETS:
         raise ValueError(f"targets must be one of {tuple(_TARGETS)}, got {targets!r}")
+    if not 0 < keep <= 1:
+        raise ValueError(f"keep must be in (0, 1], got {keep!r}")
     candidates = np.asarray(candidates, dtype=float)
     width = len(model.features)
     labelled = np.asarray(labelled, dtype=float).reshape(-1, width)
@@ -60,10 +65,10 @@ def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: 
         confidence = np.abs(trust[:, None] - _TARGETS[targets]).min(axis=1)  # (C,) small = unsure
         return _greedy_paper(confidence, candidates, labelled, n, lam)
     unsure = np.abs(trust[:, None] - BOUNDARIES).min(axis=1) - model.uncertainty(candidates)
-    keep = np.argsort(unsure, kind="stable")[: max(n, (len(candidates) + 1) // 2)]
+    kept = np.argsort(unsure, kind="stable")[: max(n, int(np.ceil(keep * len(candidates))))]
     low, high = feature_box(model.features)
     scaled = lambda x: 2 * (x - low) / (high - low) - 1  # noqa: E731
-    return keep[_greedy_kcenter(scaled(candidates[keep]), scaled(labelled), n)]
+    return kept[_greedy_kcenter(scaled(candidates[kept]), scaled(labelled), n)]
 
 
 def propose_queries(model: STLModel, existing_psi, low, high, n: int, seed: int = 0, *,

@@ -1,0 +1,87 @@
+"""The reproduction benchmark: a small checked experiment, statistics, and the CLI end to end."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from trust_monitor import STLModel, propose_queries
+from trust_monitor.bench.experiments import make_test_set, score_levels
+from trust_monitor.bench.flights import sample_raw_features
+from trust_monitor.bench.statistics import Estimate, PairedComparison
+from trust_monitor.cli import main
+from trust_monitor.features import feature_box
+from trust_monitor.operators import easy_operator
+
+
+def test_active_queries_beat_random_ratings_on_an_easy_operator():
+    op, (low, high) = easy_operator(), feature_box()
+    gains = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        test = make_test_set(op, 500, rng)
+        raw = sample_raw_features(40, rng)
+        levels = op.rate(raw, rng)
+        random40 = STLModel(seed=seed).fit_levels(raw, levels)
+        m20 = STLModel(seed=seed).fit_levels(raw[:20], levels[:20])
+        q = propose_queries(m20, raw[:20], low, high, 20, seed=seed)
+        active = STLModel(seed=seed).fit_levels(np.vstack([raw[:20], q]),
+                                               np.concatenate([levels[:20], op.rate(q, rng)]))
+        gains.append(score_levels(active, test)["level_box_bayes"] - score_levels(random40, test)["level_box_bayes"])
+    # over the whole feasible box, 20 well-placed queries teach more than 20 more raw flights
+    assert np.mean(gains) > 0 and sum(g > 0 for g in gains) >= 3
+
+
+def test_estimate_and_paired_comparison():
+    e = Estimate.of([1.0, 2.0, 3.0])
+    assert e.mean == 2.0 and e.high - e.mean == pytest.approx(4.302653 / np.sqrt(3), rel=1e-5)
+    assert e.percent() == "200.0 [-48.4, 448.4]"
+    same = PairedComparison.of([0.5, 0.6, 0.7], [0.5, 0.6, 0.7])
+    assert (same.p_t, same.p_wilcoxon, same.wins, same.losses) == (1.0, 1.0, 0, 0)
+    rng = np.random.default_rng(0)
+    a = rng.normal(0.7, 0.05, 30)
+    better = PairedComparison.of(a, a + 0.02 + rng.normal(0, 0.01, 30))
+    assert better.p_t < 1e-6 and better.wins > 25 and better.difference.low > 0
+
+
+def test_quick_bench_writes_results_and_plots(tmp_path):
+    out = tmp_path / "bench"
+    assert main(["bench", "--quick", "--runs", "2", "--jobs", "2", "--test-size", "200", "--out", str(out)]) == 0
+    text = (out / "results.md").read_text()
+    for heading in ("## Experiment 1", "## Experiment 2", "## Experiment 3", "## Learning curves", "## Speed"):
+        assert heading in text
+    assert "Runs per setting: 2" in text and "improved (default)" in text and "| 80 |" in text
+    # every accuracy cell is a percentage with its confidence interval
+    cells = re.findall(r"\| (\d+\.\d) \[(-?\d+\.\d), (\d+\.\d)\] \|", text)
+    assert len(cells) > 50
+    assert all(0 <= float(m) <= 100 for m, _, _ in cells)
+    for png in ("exp1_active_learning.png", "exp2_heterogeneous.png", "learning_curves.png",
+                "fig5_raw_vs_generated.png"):
+        image = matplotlib.image.imread(out / png)
+        assert image.shape[0] > 300 and image.shape[1] > 600
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["--runs", "0"], 2, "must be at least 1"),
+    (["--jobs", "many"], 2, "invalid"),
+    (["--speed"], 2, "unrecognized arguments"),
+])
+def test_bad_usage_is_a_one_line_error(args, code, message):
+    proc = subprocess.run([sys.executable, "-m", "trust_monitor.cli", "bench", *args],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == code
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_unwritable_out_is_a_runtime_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    proc = subprocess.run([sys.executable, "-m", "trust_monitor.cli", "bench", "--quick", "--out",
+                           str(blocker / "bench")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().startswith("bench: cannot create the results folder") and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
