@@ -51,6 +51,7 @@ _PX4 = {  # action -> (command, p1, p2, p3)
     "land": (mav.MAV_CMD_NAV_LAND,),
     "resume": (mav.MAV_CMD_DO_SET_MODE, 1, 4, 4),
 }
+SLOT_PARAMS = ("FORM_SLOT_N", "FORM_SLOT_E", "FORM_SLOT_D")  # a robot's formation slot (sitl_fake)
 _ARDUPILOT_MODES = {"hold": ("LOITER", "HOLD"), "rtl": ("RTL",), "resume": ("AUTO",)}
 
 
@@ -240,7 +241,7 @@ class Guidance:
             else str(ack.result)
         self._finish(p, "accepted" if ack.result == mav.MAV_RESULT_ACCEPTED else "rejected", name, now)
 
-    def request_params(self, sysid: int, names: tuple[str, ...] = ("FORM_SLOT_N", "FORM_SLOT_E")) -> int:
+    def request_params(self, sysid: int, names: tuple[str, ...] = SLOT_PARAMS) -> int:
         """Ask a robot for parameters (the formation slot, by default); the PARAM_VALUE replies
         update its state. Returns how many requests left."""
         robot = self.robots.get(sysid)

@@ -272,6 +272,10 @@ class Ingest:
             refused = 0
         if mid == _SYSTEM_TIME:
             self._clock_event(sysid, clock.system_time(msg.time_unix_usec, msg.time_boot_ms), now)
+            released = clock.release()
+            if released:  # the robot no longer holds the team back
+                self._add_samples(sysid, robot, released)
+                self._due = True
         elif robot.position_fresh:
             robot.position_fresh = False
             self._sample(sysid, robot, clock, msg.time_boot_ms)
@@ -289,12 +293,18 @@ class Ingest:
         p, v = robot.pos_ned, robot.vel_ned
         row = (p[0], p[1], p[2], v[0], v[1], v[2], robot.heading, robot.battery_remaining,
                robot.roll, robot.pitch)
+        stamped = clock.stamp(t_ms, row)
+        self._add_samples(sysid, robot, stamped)
+        if len(stamped) > 1:  # it waited for alignment, and may have been holding the team back
+            self._due = True
+        robot.clock_source = clock.source
+
+    def _add_samples(self, sysid: int, robot: RobotState, stamped: list[tuple[float, tuple]]) -> None:
         add = self.windower.add
-        for t, r in clock.stamp(t_ms, row):
-            if add(sysid, t, r):
+        for t, row in stamped:
+            if add(sysid, t, row):
                 self._due = True
             robot.team_time_s = t
-        robot.clock_source = clock.source
 
     # ---------------------------------------------------------------- robots and other components
 

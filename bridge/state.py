@@ -14,8 +14,9 @@ frame when HOME_POSITION is known (PX4 and ArduPilot put their local origin at h
 
 **Battery.** BATTERY_STATUS (battery 0) once seen, else SYS_STATUS (as MAVSDK does).
 
-**Formation slot.** Parameters FORM_SLOT_N / FORM_SLOT_E (PARAM_VALUE, metres about the team
-centroid), when someone asked the vehicle for them; a configured slot overrides them.
+**Formation slot.** Parameters FORM_SLOT_N / _E / _D (PARAM_VALUE, metres about the team centroid,
+not rotating with travel), when someone asked the vehicle for them (`Guidance.request_params`); a
+configured slot (IngestConfig.slots, e.g. from the scenario file) overrides them.
 
 Invalid fields (NaN or infinite floats, latitudes out of range, "unknown" sentinels) are not applied;
 `apply` returns how many it refused so the caller can count them.
@@ -315,13 +316,18 @@ def _gps_raw(s: RobotState, m, frame: TeamFrame) -> int:
     return 0
 
 
+_SLOT_AXES = {"FORM_SLOT_N": 0, "FORM_SLOT_E": 1, "FORM_SLOT_D": 2}
+
+
 def _param_value(s: RobotState, m, frame: TeamFrame) -> int:
-    if m.param_id not in ("FORM_SLOT_N", "FORM_SLOT_E"):
+    axis = _SLOT_AXES.get(m.param_id)
+    if axis is None:
         return 0
     if not math.isfinite(m.param_value):
         return 1
-    n, e, d = s.slot_ned or (0.0, 0.0, 0.0)
-    s.slot_ned = (m.param_value, e, d) if m.param_id == "FORM_SLOT_N" else (n, m.param_value, d)
+    slot = list(s.slot_ned or (0.0, 0.0, 0.0))
+    slot[axis] = m.param_value
+    s.slot_ned = tuple(slot)
     return 0
 
 

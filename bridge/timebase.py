@@ -171,7 +171,7 @@ class VehicleClock:
     @property
     def waiting(self) -> bool:
         """Samples are held until the clock is aligned."""
-        return bool(self._pending)
+        return self.offset_s is None and bool(self._pending)
 
     # ---- internals
 

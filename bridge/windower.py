@@ -239,7 +239,7 @@ class Windower:
         outside = (u < tj[0]) | (u > tj[-1])
         if len(tj) > 1 and (np.diff(tj) > g).any():
             idx = np.searchsorted(tj, u, side="right").clip(1, len(tj) - 1)
-            outside |= (tj[idx] - tj[idx - 1]) > g
+            outside |= ((tj[idx] - tj[idx - 1]) > g) & (u != tj[idx - 1])  # a sample itself is known
         out[:, outside] = np.nan
 
     def _trim(self) -> None:
