@@ -57,7 +57,9 @@ class SimVehicle:
         self.mav = mav.MAVLink(None, self.sysid, self.compid)
 
     def pack(self, msg) -> bytes:
-        return msg.pack(self.mav, force_mavlink1=self.mavlink1)
+        data = msg.pack(self.mav, force_mavlink1=self.mavlink1)
+        self.mav.seq = (self.mav.seq + 1) % 256  # pymavlink counts only in send()
+        return data
 
     def heartbeat(self, custom_mode: int = PX4_MISSION, armed: bool = True) -> bytes:
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)

@@ -115,6 +115,7 @@ class Sender:
                 now = int((time.time() - _SIGNING_EPOCH_UNIX) * 100_000)
                 self.mav.signing.timestamp = max(self.mav.signing.timestamp, now)
             data = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256  # pymavlink counts only in send()
         ok = self.links.send(link_name, data, sysid)
         if ok:
             self.sent += 1
