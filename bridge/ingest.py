@@ -353,7 +353,7 @@ class Ingest:
         if event == Event.REBOOT:
             self._stats.clock_resets += 1
             robot.boots += 1
-            log.warning("uav%d: vehicle clock went back: reboot #%d", sysid, robot.boots)
+            self._warn(f"reboot:{sysid}", f"uav{sysid}: vehicle clock went back: reboot #{robot.boots}")
             if self._clocks[sysid].suspect_duplicate:
                 self._note_evidence(sysid, now, "repeated clock resets")
         elif event == Event.JUMP:
