@@ -17,7 +17,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 QUICK = {"runs": 4, "test_size": 500, "simulations": 300, "curve_sizes": (20, 40, 60), "timing_repeats": 3}
-FULL = {"runs": 30, "test_size": 1000, "simulations": 2000, "curve_sizes": tuple(range(20, 101, 10)),
+FULL = {"runs": 50, "test_size": 1000, "simulations": 2000, "curve_sizes": tuple(range(20, 101, 10)),
         "timing_repeats": 7}
 
 
@@ -29,20 +29,27 @@ def _positive(text: str) -> int:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.description = __doc__.split("\n\n")[0] + " " + __doc__.split("\n\n")[1].replace("\n", " ")
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = (
+        "Reproduce the paper's experiments (active learning, heterogeneous data, Fig. 5) with\n"
+        "simulated operators, for the paper's method and the improved default; write results.md\n"
+        "and PNG plots. A run is one simulated participant and seed; every method in a run sees\n"
+        "the same data, so methods and settings compare paired.")
+    parser.epilog = ("examples:\n  trust-monitor bench --quick                 # CI-sized, under two minutes\n"
+                     "  trust-monitor bench --runs 30 --out logs/b30  # 30 runs into logs/b30/")
     parser.add_argument("--quick", action="store_true",
                         help="CI-sized run: 4 runs, 500 test items, 300 KS simulations, short curves (< 2 min)")
-    parser.add_argument("--out", type=Path, help="results folder (default: logs/bench_<timestamp>)")
-    parser.add_argument("--runs", type=_positive,
+    parser.add_argument("--out", type=Path, metavar="DIR", help="results folder (default: logs/bench_<timestamp>)")
+    parser.add_argument("--runs", type=_positive, metavar="N",
                         help=f"runs per setting, participant × seed (default {FULL['runs']}; {QUICK['runs']} with --quick)")
-    parser.add_argument("--participants", type=_positive, default=10,
+    parser.add_argument("--participants", type=_positive, metavar="P", default=10,
                         help="simulated participants; run r uses participant r %% P and seed S + r // P (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
-    parser.add_argument("--jobs", type=_positive, default=min(2, os.cpu_count() or 1),
+    parser.add_argument("--seed", type=int, metavar="S", default=0, help="first seed (default 0)")
+    parser.add_argument("--jobs", type=_positive, metavar="J", default=min(2, os.cpu_count() or 1),
                         help="worker processes (default: 2, or 1 on a single core)")
-    parser.add_argument("--test-size", type=_positive,
+    parser.add_argument("--test-size", type=_positive, metavar="N",
                         help=f"test items per test set (default {FULL['test_size']}; {QUICK['test_size']} with --quick)")
-    parser.add_argument("--simulations", type=_positive,
+    parser.add_argument("--simulations", type=_positive, metavar="B",
                         help=f"Monte-Carlo samples per 2-D KS test (default {FULL['simulations']}; "
                              f"{QUICK['simulations']} with --quick)")
 

@@ -50,10 +50,12 @@ EXP1_ARMS = (
     Arm("improved model, paper queries", "improved"),
     DEFAULT,
 )
-# Experiment 2 varies what task b depends on, one change at a time up to the default.
+# Experiment 2 varies what task b depends on, one change at a time up to the default (plus λ alone,
+# to tell its effect from the temperature's).
 EXP2_ARMS = (
     PAPER,
     Arm("paper + box scaling", "paper", {"scaling": "box"}),
+    Arm("paper + box scaling + λ = 10 (β = 1)", "paper", {"scaling": "box", "lam": 10.0}),
     Arm("+ learnt β", "paper", {"scaling": "box", "temperature": "learned", "beta": 5.0}),
     Arm("+ λ = 10", "paper", {"scaling": "box", "temperature": "learned", "beta": 5.0, "lam": 10.0}),
     DEFAULT,

@@ -68,6 +68,12 @@ def _pct(values) -> str:
     return Estimate.of(values).percent()
 
 
+def _measure_row(r: Results, experiment: str, arm, setting: str, measures, paper: str) -> str:
+    """One table row: an arm and setting, a cell per measure, then the paper's figure."""
+    cells = [_pct(r.get(experiment, arm.name, setting, m)) for m in measures]
+    return f"| {arm.name} | {setting} | " + " | ".join(cells) + f" | {paper} |"
+
+
 def _paired_row(label: str, a, b) -> str:
     c = PairedComparison.of(a, b)
     d = c.difference
@@ -95,12 +101,8 @@ def _exp1(r: Results) -> list[str]:
     lines = ["## Experiment 1: active learning (level accuracy)", "",
              "| arm | training ratings | vs Bayes, raw test | vs noisy, raw test | vs Bayes, box test | paper |",
              "|---|---|---|---|---|---|"]
-    for arm in EXP1_ARMS:
-        for setting in PAPER_EXP1:
-            k = ("exp1", arm.name, setting)
-            lines.append(f"| {arm.name} | {setting} | {_pct(r.get(*k, 'level_raw_bayes'))} | "
-                         f"{_pct(r.get(*k, 'level_raw_noisy'))} | {_pct(r.get(*k, 'level_box_bayes'))} | "
-                         f"{PAPER_EXP1[setting]} |")
+    lines += [_measure_row(r, "exp1", arm, setting, ("level_raw_bayes", "level_raw_noisy", "level_box_bayes"),
+                           PAPER_EXP1[setting]) for arm in EXP1_ARMS for setting in PAPER_EXP1]
     lines += [f"| noise ceiling | | | {_pct(r.ceilings['level_raw'])} | | |", "",
               "Paired differences (vs Bayes, raw test unless noted):", "", *PAIRED_HEAD]
     for arm in EXP1_ARMS:
@@ -120,12 +122,8 @@ def _exp2(r: Results) -> list[str]:
     lines = ["## Experiment 2: heterogeneous data (level and preference accuracy)", "",
              "| arm | training data | level vs Bayes | level vs noisy | preference vs Bayes | preference vs noisy "
              "| paper (level / preference) |", "|---|---|---|---|---|---|---|"]
-    for arm in EXP2_ARMS:
-        for setting, (lvl, pref) in PAPER_EXP2.items():
-            k = ("exp2", arm.name, setting)
-            lines.append(f"| {arm.name} | {setting} | {_pct(r.get(*k, 'level_raw_bayes'))} | "
-                         f"{_pct(r.get(*k, 'level_raw_noisy'))} | {_pct(r.get(*k, 'pref_bayes'))} | "
-                         f"{_pct(r.get(*k, 'pref_noisy'))} | {lvl} / {pref} |")
+    lines += [_measure_row(r, "exp2", arm, setting, ("level_raw_bayes", "level_raw_noisy", "pref_bayes", "pref_noisy"),
+                           " / ".join(PAPER_EXP2[setting])) for arm in EXP2_ARMS for setting in PAPER_EXP2]
     lines += [f"| noise ceiling | | | {_pct(r.ceilings['level_raw'])} | | {_pct(r.ceilings['pref'])} | |", "",
               "Paired differences (raw test, vs Bayes):", "", *PAIRED_HEAD]
     for arm in EXP2_ARMS:
