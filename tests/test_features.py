@@ -1,6 +1,9 @@
 """Trust features on hand-made trajectories with known answers."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -114,3 +117,9 @@ def test_registry_add_feature_and_box():
         F.feature_box(("avg_speed", "nope"))
     with pytest.raises(ValueError, match="below"):
         F.register_feature(F.FeatureSpec("bad_box", "1", lambda w: 0.0, F.mean, 1.0, 1.0))
+
+
+def test_package_import_stays_light():
+    code = "import sys, trust_monitor, trust_monitor.features; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"  # torch loads only when the model is first used
