@@ -15,6 +15,7 @@ from sitl_fake import params as P
 from sitl_fake.counters import Counters
 from sitl_fake.params import ParamStore
 from sitl_fake.px4 import FlightMode
+from sitl_fake.signing import BAD, SIGNED
 from sitl_fake.telemetry import STREAM_RATES, StreamSchedule, Telemetry
 from sitl_fake.truth import TruthLog
 from sitl_fake.vehicle import FORCED_DISARM, Vehicle
@@ -60,7 +61,8 @@ class Dispatcher:
             "PING": self._ping,
         }
 
-    def handle(self, msg, t: float) -> list[Reply]:
+    def handle(self, msg, auth: str, t: float) -> list[Reply]:
+        """Replies to one message; auth says how it was signed (sitl_fake.signing SIGNED/UNSIGNED/BAD)."""
         kind = msg.get_type()
         handler = self.handlers.get(kind)
         if handler is None or msg.get_srcSystem() == self.v.sysid:
@@ -70,8 +72,8 @@ class Dispatcher:
         if kind != "PING" and (target not in (0, self.v.sysid) or component not in (0, 1)):
             self.counters.wrong_target += 1
             return []
-        if self.signing and kind in NEEDS_SIGNATURE and not msg.get_signed():
-            if msg._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
+        if self.signing and kind in NEEDS_SIGNATURE and auth != SIGNED:
+            if auth == BAD:
                 self.counters.bad_signature_rejected += 1
             else:
                 self.counters.unsigned_rejected += 1
@@ -103,24 +105,27 @@ class Dispatcher:
     def _execute(self, command: int, p: tuple, t: float, extra: list[Reply]) -> int:
         """Carry out one command; replies other than the ACK go to `extra`."""
         v = self.v
+        n = [int(x) if math.isfinite(x) and abs(x) < 2**31 else -1 for x in p]  # integer params; -1 if not a number
         if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            return self._request(int(p[0]), t, extra)
+            return self._request(n[0], t, extra)
         if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._request(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t, extra)
         if command == mavlink.MAV_CMD_GET_HOME_POSITION:
             return self._request(mavlink.MAVLINK_MSG_ID_HOME_POSITION, t, extra)
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return self._set_interval(int(p[0]), p[1], t)
+            return self._set_interval(n[0], p[1], t)
         if command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
-            name = _MSG_NAMES.get(int(p[0]))
+            name = _MSG_NAMES.get(n[0])
             if name is None:
                 return UNSUPPORTED
             interval = self.streams.interval(name)
-            extra.append(("MESSAGE_INTERVAL", (int(p[0]), -1 if interval is None else int(interval * 1e6))))
+            extra.append(("MESSAGE_INTERVAL", (n[0], -1 if interval is None else int(interval * 1e6))))
             return ACCEPTED
         # the rest change the vehicle: carried out, then recorded
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            what, result = ("arm", v.arm()) if p[0] >= 0.5 else ("disarm", v.disarm(force=int(p[1]) == FORCED_DISARM))
+            if not math.isfinite(p[0]):
+                return DENIED  # neither arm (1) nor disarm (0)
+            what, result = ("arm", v.arm()) if p[0] >= 0.5 else ("disarm", v.disarm(force=n[1] == FORCED_DISARM))
         elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
             what, result = "takeoff", v.takeoff(self._takeoff_height(p[6]))
         elif command == mavlink.MAV_CMD_NAV_LAND:
@@ -134,7 +139,7 @@ class Dispatcher:
         elif command == mavlink.MAV_CMD_DO_PAUSE_CONTINUE:
             what, result = ("resume", v.set_mode(FlightMode.MISSION)) if p[0] >= 0.5 else ("hold", v.set_mode(FlightMode.HOLD))
         elif command == mavlink.MAV_CMD_DO_SET_MODE:
-            mode = FlightMode.from_px4(int(p[1]), int(p[2])) if int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else None
+            mode = FlightMode.from_px4(n[1], n[2]) if n[0] > 0 and n[0] & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else None
             if mode is None:
                 return UNSUPPORTED
             what, result = f"mode {mode.name}", v.set_mode(mode)
@@ -206,7 +211,7 @@ class Dispatcher:
     def _param_read(self, msg, t: float) -> list[Reply]:
         index = msg.param_index if msg.param_index >= 0 else P.INDEX.get(_text(msg.param_id), -1)
         if not 0 <= index < len(P.SPECS):
-            self.counters.unknown_params += 1
+            self.counters.rejected_params += 1
             return []
         return [("PARAM_VALUE", self.v.params.param_value(index))]
 
@@ -214,7 +219,7 @@ class Dispatcher:
         name = _text(msg.param_id)
         spec = P.BY_NAME.get(name)
         if spec is None or not math.isfinite(msg.param_value):
-            self.counters.unknown_params += 1
+            self.counters.rejected_params += 1
             return []  # PX4 does not answer a set of an unknown parameter
         self._set_param(name, P.decode_value(spec, msg.param_value, msg.param_type), t)
         return [("PARAM_VALUE", self.v.params.param_value(P.INDEX[name]))]

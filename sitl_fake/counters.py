@@ -18,7 +18,8 @@ class Counters:
     commands: int = 0  # COMMAND_LONG/COMMAND_INT/SET_MODE handled (acknowledged)
     commands_unsupported: int = 0
     param_sets: int = 0
-    unknown_params: int = 0
+    handler_errors: int = 0  # a message that made its handler fail (logged): the vehicle carries on
+    rejected_params: int = 0  # PARAM_SET/READ of an unknown name or index, or a non-finite value
     messages_sent: int = 0
     datagrams_sent: int = 0
     bytes_sent: int = 0

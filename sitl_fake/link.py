@@ -12,6 +12,7 @@ import time
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_fake.counters import Counters
+from sitl_fake.signing import UNSIGNED, SignatureCheck
 
 Address = tuple[str, int]
 PEER_TIMEOUT_S = 10.0  # wall seconds without hearing from a peer before its stream stops
@@ -70,22 +71,20 @@ class Endpoint:
 
 
 class Inbox:
-    """Parses the datagrams one vehicle receives, checking signatures when a key is set.
+    """Parses the datagrams one vehicle receives and says how each message was signed.
 
     Every datagram is parsed on its own (UDP has no stream): a frame cut short at its end is
-    counted and dropped, so it cannot glue itself to the next datagram.
+    counted and dropped, so it cannot glue itself to the next datagram. pymavlink parses without
+    the key (it then passes signed frames through untouched); SignatureCheck judges them.
     """
 
     def __init__(self, sysid: int, key: bytes | None):
         self.parser = mavlink.MAVLink(None, sysid, 1)
         self.parser.robust_parsing = True
-        if key is not None:
-            self.parser.signing.secret_key = key
-            # let unsigned frames through to the dispatcher, which refuses the ones that need a signature
-            # (pymavlink asks this callback for wrongly signed frames too; they arrive with _signed False)
-            self.parser.signing.allow_unsigned_callback = lambda _mav, _msgid: True
+        self.signatures = SignatureCheck(key) if key is not None else None
 
-    def parse(self, data: bytes, counters: Counters) -> list:
+    def parse(self, data: bytes, counters: Counters) -> list[tuple[object, str]]:
+        """The valid messages in one datagram, each with SIGNED, UNSIGNED or BAD."""
         counters.datagrams_in += 1
         parser = self.parser
         messages = parser.parse_buffer(data) or []
@@ -94,12 +93,14 @@ class Inbox:
             parser.buf, parser.buf_index, parser.expected_length = bytearray(), 0, _EMPTY_PARSER_LENGTH
         good = []
         for msg in messages:
-            kind = msg.get_type()
-            if kind == "BAD_DATA":
+            if msg.get_type() == "BAD_DATA":
                 counters.bad_frames += 1
             elif isinstance(msg, mavlink.MAVLink_unknown):
                 counters.unknown_messages += 1
             else:
                 counters.messages_in += 1
-                good.append(msg)
+                auth = UNSIGNED
+                if self.signatures is not None:
+                    auth = self.signatures.check(bytes(msg.get_msgbuf()), msg.get_srcSystem(), msg.get_srcComponent())
+                good.append((msg, auth))
         return good

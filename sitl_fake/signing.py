@@ -1,4 +1,9 @@
-"""MAVLink2 signing: the shared secret key, and the signature block of outgoing frames."""
+"""MAVLink2 signing: the shared secret key, signing outgoing frames and checking incoming ones.
+
+Incoming frames are checked here rather than by pymavlink, whose check records a stream's
+timestamp before comparing the signature: a forged frame with a late timestamp would then lock
+out the genuine sender as a "replay".
+"""
 from __future__ import annotations
 
 import hashlib
@@ -8,6 +13,13 @@ import time
 # Signing timestamps count 10 µs units since 2015-01-01 00:00 UTC.
 SIGNING_EPOCH_UNIX = 1420070400
 SIGNATURE_LEN = 13  # link id (1) + timestamp (6) + signature (6)
+NEW_STREAM_SLACK = 60 * 100_000  # a new stream's first timestamp may lag our clock by up to 1 minute
+SIGNED, UNSIGNED, BAD = "signed", "unsigned", "bad"
+
+
+def signing_now() -> int:
+    """The current time in signing units (10 µs since 2015-01-01)."""
+    return int((time.time() - SIGNING_EPOCH_UNIX) * 100_000)
 
 
 def parse_key(text: str) -> bytes:
@@ -34,11 +46,33 @@ class Signer:
         self._last = 0
 
     def _timestamp(self) -> int:
-        now = int((time.time() - SIGNING_EPOCH_UNIX) * 100_000)
-        self._last = max(now, self._last + 1)
+        self._last = max(signing_now(), self._last + 1)
         return self._last
 
     def sign(self, frame: bytes) -> bytes:
         """frame (header + payload + CRC, incompat flag 0x01 already set) with its signature block."""
         head = frame + struct.pack("<BQ", self.link_id, self._timestamp())[:7]
         return head + hashlib.sha256(self.key + head).digest()[:6]
+
+
+class SignatureCheck:
+    """Verifies incoming signed frames: right key, and a timestamp newer than the stream's last."""
+
+    def __init__(self, key: bytes):
+        self.key = key
+        self._streams: dict[tuple[int, int, int], int] = {}  # (link id, sysid, compid) -> last timestamp
+
+    def check(self, frame: bytes, sysid: int, compid: int) -> str:
+        """SIGNED, UNSIGNED (no signature block) or BAD (wrong signature, replayed or stale)."""
+        if len(frame) < 12 + SIGNATURE_LEN or frame[0] != 0xFD or not frame[2] & 0x01:
+            return UNSIGNED
+        if hashlib.sha256(self.key + frame[:-6]).digest()[:6] != frame[-6:]:
+            return BAD
+        link_id = frame[-13]
+        stamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (link_id, sysid, compid)
+        last = self._streams.get(stream)
+        if (last is not None and stamp <= last) or (last is None and stamp < signing_now() - NEW_STREAM_SLACK):
+            return BAD
+        self._streams[stream] = stamp
+        return SIGNED

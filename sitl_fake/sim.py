@@ -308,8 +308,14 @@ class FakeSitl:
         if messages:
             ep.heard(addr)
         frames = []
-        for msg in messages:
-            for name, values in unit.dispatcher.handle(msg, self.t):
+        for msg, auth in messages:
+            try:
+                replies = unit.dispatcher.handle(msg, auth, self.t)
+            except Exception:  # a message nobody foresaw must not take the simulator down
+                self._counters.handler_errors += 1
+                log.exception("sysid %d: handling %s failed", unit.vehicle.sysid, msg.get_type())
+                continue
+            for name, values in replies:
                 frame = unit.framer.frame(name, values)
                 if frame is not None:
                     frames.append(frame)

@@ -186,7 +186,7 @@ class Vehicle:
         if not self.armed or not self.landed:
             return RESULT.MAV_RESULT_DENIED
         height = self.params["MIS_TAKEOFF_ALT"] if height is None else height
-        self.takeoff_d = self.home[2] - max(height, 0.5)
+        self.takeoff_d = self.home[2] - min(max(height, 0.5), 500.0)
         self.mode = FlightMode.TAKEOFF
         self.landed = False
         self.notify("Takeoff detected")
