@@ -12,8 +12,9 @@ preset, ``"improved"`` (the default, chosen by the benchmark; see trust_monitor/
 the notes point to: features scaled from the feasible box to [-1, 1], a learnt preference temperature β
 (P(p≻q) = σ(β(f_p − f_q)), which lifts the σ(2) cap of softmax over values in [-1, 1]), a stronger
 anchor λ = 10, and an ensemble of five networks whose spread is the model's uncertainty. Joint training
-on both feedback types (``preferences="joint"``) and bootstrapped members are options the benchmark did
-not favour. Every option can be set alone: ``STLModel("paper", scaling="box")``.
+on both feedback types (``preferences="joint"``) is an option the benchmark shows to be worse, and
+bootstrapped members did worse while tuning. Every option can be set alone:
+``STLModel("paper", scaling="box")``.
 
 The ensemble is one batched network (member weights stacked on a leading axis), so E members train in
 about the time of one.
