@@ -32,7 +32,6 @@ log = logging.getLogger(__name__)
 
 _MAX_DATAGRAMS = 512  # per read call, so one busy link cannot starve the others
 _READ_SIZE = 65536
-_RECONNECT_S = 1.0
 _FILE_BATCH = 256
 
 
@@ -172,6 +171,8 @@ class UdpLink(Link):
 class TcpLink(Link):
     """tcp: connects out and reconnects after a drop; tcpin: serves one client at a time."""
 
+    reconnect_s = 1.0  # pause between reconnection attempts
+
     def __init__(self, name: str, host: str, port: int, listen: bool):
         super().__init__(name)
         self.addr = (host, port)
@@ -223,7 +224,7 @@ class TcpLink(Link):
                 if time.monotonic() < self._next_try:
                     time.sleep(min(timeout, max(0.0, self._next_try - time.monotonic())))
                     return []
-                self._next_try = time.monotonic() + _RECONNECT_S
+                self._next_try = time.monotonic() + self.reconnect_s
                 if not self._connect():
                     return []
                 log.info("%s: reconnected", self.name)
@@ -246,7 +247,7 @@ class TcpLink(Link):
         if self.sock is not None:
             self.sock.close()
         self.sock = None
-        self._next_try = time.monotonic() + _RECONNECT_S
+        self._next_try = time.monotonic() + self.reconnect_s
 
     def send(self, data: bytes, sysid: int | None = None) -> bool:
         if self.sock is None:
