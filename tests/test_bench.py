@@ -15,25 +15,25 @@ from trust_monitor.bench.flights import sample_raw_features
 from trust_monitor.bench.statistics import Estimate, PairedComparison
 from trust_monitor.cli import main
 from trust_monitor.features import feature_box
-from trust_monitor.operators import easy_operator
+from trust_monitor.operators import population
 
 
-def test_active_queries_beat_random_ratings_on_an_easy_operator():
-    op, (low, high) = easy_operator(), feature_box()
+def test_active_queries_beat_random_ratings_over_the_box():
+    """Experiment 1's paired design on four participants: 40 random + 20 active vs 60 random."""
+    low, high = feature_box()
     gains = []
-    for seed in range(4):
-        rng = np.random.default_rng(seed)
+    for op in population()[:4]:
+        rng = np.random.default_rng(0)
         test = make_test_set(op, 500, rng)
-        raw = sample_raw_features(40, rng)
+        raw = sample_raw_features(60, rng)
         levels = op.rate(raw, rng)
-        random40 = STLModel(seed=seed).fit_levels(raw, levels)
-        m20 = STLModel(seed=seed).fit_levels(raw[:20], levels[:20])
-        q = propose_queries(m20, raw[:20], low, high, 20, seed=seed)
-        active = STLModel(seed=seed).fit_levels(np.vstack([raw[:20], q]),
-                                               np.concatenate([levels[:20], op.rate(q, rng)]))
-        gains.append(score_levels(active, test)["level_box_bayes"] - score_levels(random40, test)["level_box_bayes"])
+        random60 = STLModel(seed=0).fit_levels(raw, levels)
+        m40 = STLModel(seed=0).fit_levels(raw[:40], levels[:40])
+        q = propose_queries(m40, raw[:40], low, high, 20, seed=0)
+        active = STLModel(seed=0).fit_levels(np.vstack([raw[:40], q]), np.concatenate([levels[:40], op.rate(q, rng)]))
+        gains.append(score_levels(active, test)["level_box_bayes"] - score_levels(random60, test)["level_box_bayes"])
     # over the whole feasible box, 20 well-placed queries teach more than 20 more raw flights
-    assert np.mean(gains) > 0 and sum(g > 0 for g in gains) >= 3
+    assert np.mean(gains) > 0.02 and sum(g > 0 for g in gains) >= 3, gains
 
 
 def test_estimate_and_paired_comparison():
