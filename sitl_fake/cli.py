@@ -149,15 +149,19 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(scenario, indent=2))
         return 0
     sitl = FakeSitl(config)
-    signal.signal(signal.SIGTERM, lambda *_: sitl.request_stop())
+
+    def on_signal(signum, _frame) -> None:
+        log.info("stopping (%s)", "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
+        sitl.request_stop()
+
+    # explicit handlers: Ctrl-C must work even when started from a script that ignores SIGINT
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     sitl.start()
     wall0 = time.monotonic()
-    try:
-        while sitl.running:
-            sitl.join(STATUS_EVERY_S)
-            log.info("%s", _status(sitl, wall0))
-    except KeyboardInterrupt:
-        log.info("stopping (Ctrl-C)")
+    while sitl.running:
+        sitl.join(STATUS_EVERY_S)
+        log.info("%s", _status(sitl, wall0))
     sitl.stop()
     log.info("stopped at t=%.1f s simulated", sitl.sim_time)
     return 0

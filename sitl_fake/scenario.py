@@ -86,6 +86,8 @@ class Scenario:
 
     def to_json(self) -> dict:
         out = asdict(self)
+        out["targets"] = [list(t) for t in self.targets]
+        out["slots"] = [list(s) for s in self.slots]
         out["faults"] = [str(f) for f in self.faults]
         out["vehicle_params"] = {str(k): v for k, v in self.vehicle_params.items()}
         return out
