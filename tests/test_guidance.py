@@ -1,0 +1,162 @@
+"""Guidance commands against the fake SITL over real UDP: ACKs, retries, rejection, signing."""
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+from conftest import free_udp_port
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from bridge.bench_ingest import SimVehicle
+from bridge.decode import FrameParser
+from bridge.guidance import Guidance, Sender, encode_action, parse_signing_key
+from bridge.ingest import Ingest
+from bridge.links import LinkSet, open_link
+from sitl_fake import FakeSitl, SitlConfig
+
+
+class Bridge:
+    """Links + Ingest + Guidance, as a live bridge wires them; `pump` reads and feeds."""
+
+    def __init__(self, port: int, key: bytes | None = None):
+        self.links = LinkSet([open_link(f"udpin:127.0.0.1:{port}")])
+        self.ingest = Ingest()
+        self.sent = []
+        self.guidance = Guidance(Sender(self.links, signing_key=key, on_tx=self.sent.append), self.ingest.robots)
+        self.ingest.listeners.append(self.guidance)
+
+    def pump(self, timeout: float) -> None:
+        for c in self.links.read(timeout):
+            self.ingest.feed(c)
+
+    def pump_until(self, done, wall_s: float = 20.0) -> bool:
+        deadline = time.monotonic() + wall_s
+        while not done() and time.monotonic() < deadline:
+            self.pump(0.05)
+        return done()
+
+
+def sitl_config(port: int, **kw) -> SitlConfig:
+    return SitlConfig(**{"vehicles": 2, "speedup": 20.0, "api_port": port, "api_ports": 1, "gcs_port": None,
+                         "bind_api": 0, "bind_gcs": 0, **kw})
+
+
+@pytest.fixture(scope="module")
+def flying():
+    port = free_udp_port()
+    bridge = Bridge(port)
+    with bridge.links, FakeSitl(sitl_config(port)) as sim:
+        assert bridge.pump_until(lambda: len(bridge.ingest.robots) == 2 and sim.sim_time > 12)
+        yield bridge, sim
+
+
+@pytest.mark.parametrize("action, mode, truth", [
+    ("hold", "LOITER", "HOLD"), ("resume", "MISSION", "MISSION"), ("rtl", "RTL", "RTL"),
+    ("hold", "LOITER", "HOLD"), ("mission", "MISSION", "MISSION"),
+])
+def test_command_is_accepted_and_takes_effect_in_telemetry(flying, action, mode, truth):
+    bridge, sim = flying
+    result = bridge.guidance.command(2, action, pump=bridge.pump)
+    assert result.accepted and result.result == "MAV_RESULT_ACCEPTED" and result.attempts == 1
+    assert bridge.pump_until(lambda: bridge.ingest.robots[2].mode == mode)  # the next HEARTBEAT says so
+    assert sim.vehicle(2).mode.name == truth
+
+
+def test_land_then_rtl_on_the_ground_is_rejected(flying):
+    bridge, sim = flying
+    assert bridge.guidance.command(1, "land", pump=bridge.pump).accepted
+    assert bridge.pump_until(lambda: bridge.ingest.robots[1].landed_state == "ON_GROUND", 30.0)
+    result = bridge.guidance.command(1, "rtl", pump=bridge.pump)
+    assert result.outcome == "rejected" and result.result == "MAV_RESULT_DENIED"
+
+
+def test_sent_frames_are_reported_as_tx_chunks(flying):
+    bridge, _ = flying
+    before = len(bridge.sent)
+    bridge.guidance.command(2, "hold", pump=bridge.pump)
+    sent = bridge.sent[before:]
+    assert len(sent) == 1 and sent[0].tx
+    (frame,) = FrameParser().parse(sent[0].data)
+    assert (frame.sysid, frame.compid, frame.name) == (250, 190, "COMMAND_LONG")
+
+
+def test_command_from_another_thread_while_a_reader_thread_feeds_ingest(flying):
+    bridge, sim = flying
+    stop = threading.Event()
+    reader = threading.Thread(target=lambda: [bridge.pump(0.05) for _ in iter(stop.is_set, True)])
+    reader.start()
+    try:
+        result = bridge.guidance.command(2, "resume")  # no pump: waits on the ACK event
+    finally:
+        stop.set()
+        reader.join()
+    assert result.accepted
+
+
+def test_formation_slot_params_reach_the_state(flying):
+    bridge, sim = flying
+    assert bridge.guidance.request_params(2) == 3
+    assert bridge.pump_until(lambda: bridge.ingest.robots[2].slot_ned is not None)
+    bridge.pump(0.3)  # all three replies
+    assert bridge.ingest.robots[2].slot_ned == pytest.approx(sim.vehicle(2).slot_ned, abs=1e-3)
+
+
+def test_silent_vehicle_times_out_after_the_retries():
+    port = free_udp_port()
+    bridge = Bridge(port)
+    with bridge.links, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle:
+        vehicle.bind(("127.0.0.1", 0))
+        vehicle.settimeout(0.1)
+        vehicle.sendto(SimVehicle(7).heartbeat(), ("127.0.0.1", port))  # known, then mute
+        assert bridge.pump_until(lambda: 7 in bridge.ingest.robots)
+        t0 = time.monotonic()
+        result = bridge.guidance.command(7, "hold", pump=bridge.pump)
+        took = time.monotonic() - t0
+        assert result.outcome == "timed_out" and result.attempts == 4
+        assert took >= 4 * 0.5 * 0.9
+        got, reader = [], mav.MAVLink(None)  # pymavlink reads what the vehicle received
+        try:
+            while True:
+                got += reader.parse_buffer(vehicle.recv(1000)) or []
+        except socket.timeout:
+            pass
+        assert [m.confirmation for m in got] == [0, 1, 2, 3]
+        assert all(m.target_system == 7 and m.command == 176 and m.get_srcSystem() == 250 for m in got)
+
+
+def test_unknown_robot_is_unsent():
+    bridge = Bridge(free_udp_port())
+    with bridge.links:
+        assert bridge.guidance.command(9, "land", pump=bridge.pump).outcome == "unsent"
+
+
+def test_signing_vehicle_refuses_unsigned_commands_and_accepts_signed_ones():
+    key = parse_signing_key("correct horse battery staple")
+    port = free_udp_port()
+    unsigned = Bridge(port)
+    with unsigned.links, FakeSitl(sitl_config(port, vehicles=1, signing_key=key)) as sim:
+        assert unsigned.pump_until(lambda: 1 in unsigned.ingest.robots and sim.sim_time > 12)
+        result = unsigned.guidance.command(1, "hold", pump=unsigned.pump)
+        assert result.outcome == "timed_out" and sim.counters.unsigned_rejected == 4
+        signed = Guidance(Sender(unsigned.links, signing_key=key), unsigned.ingest.robots)
+        unsigned.ingest.listeners.append(signed)
+        result = signed.command(1, "hold", pump=unsigned.pump)
+        assert result.accepted
+        assert unsigned.pump_until(lambda: unsigned.ingest.robots[1].mode == "LOITER")
+
+
+def test_encodings_and_keys():
+    assert encode_action("hold", mav.MAV_AUTOPILOT_PX4, 2)[0] == 176
+    cmd, p = encode_action("rtl", None, None)
+    assert cmd == 176 and p[:3] == [1.0, 4.0, 5.0] and all(x != x for x in p[3:])  # PX4: NaN unused
+    assert encode_action("land", mav.MAV_AUTOPILOT_PX4, 2)[0] == 21
+    assert encode_action("hold", mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav.MAV_TYPE_QUADROTOR) == \
+        (176, [1.0, 5.0, 0, 0, 0, 0, 0])  # ArduCopter LOITER, unused params 0
+    assert encode_action("resume", mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav.MAV_TYPE_FIXED_WING)[1][1] == 10.0
+    with pytest.raises(ValueError, match="unknown action"):
+        encode_action("barrel-roll", None, None)
+    assert parse_signing_key("00" * 32) == bytes(32) and len(parse_signing_key("x")) == 32
+    with pytest.raises(ValueError):
+        parse_signing_key("  ")
