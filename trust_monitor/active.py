@@ -67,8 +67,7 @@ def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: 
     unsure = np.abs(trust[:, None] - BOUNDARIES).min(axis=1) - model.uncertainty(candidates)
     kept = np.argsort(unsure, kind="stable")[: max(n, int(np.ceil(keep * len(candidates))))]
     low, high = feature_box(model.features)
-    scaled = lambda x: 2 * (x - low) / (high - low) - 1  # noqa: E731
-    return kept[_greedy_kcenter(scaled(candidates[kept]), scaled(labelled), n)]
+    return kept[_greedy_kcenter(_to_box_unit(candidates[kept], low, high), _to_box_unit(labelled, low, high), n)]
 
 
 def propose_queries(model: STLModel, existing_psi, low, high, n: int, seed: int = 0, *,
@@ -98,6 +97,11 @@ def _greedy_paper(confidence: np.ndarray, candidates: np.ndarray, labelled: np.n
         picked.append(int(np.argmin(score)))
         similarity = np.maximum(similarity, unit @ unit[picked[-1]])
     return np.array(picked)
+
+
+def _to_box_unit(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """(N, F) ψ -> (N, F) in [-1, 1] over the feasible box, so no unit dominates a distance."""
+    return 2 * (x - low) / (high - low) - 1
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:

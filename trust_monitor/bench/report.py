@@ -106,7 +106,8 @@ def _exp1(r: Results) -> list[str]:
     lines += [f"| noise ceiling | | | {_pct(r.ceilings['level_raw'])} | | |", "",
               "Paired differences (vs Bayes, raw test unless noted):", "", *PAIRED_HEAD]
     for arm in EXP1_ARMS:
-        get = lambda s, m="level_raw_bayes": r.get("exp1", arm.name, s, m)  # noqa: E731
+        def get(setting, measure="level_raw_bayes", arm=arm):
+            return r.get("exp1", arm.name, setting, measure)
         lines.append(_paired_row(f"{arm.name}: 40+20 active − 60 random", get("60 random"),
                                  get("40 random + 20 active")))
         lines.append(_paired_row(f"{arm.name}: 40+20 active − 40 random", get("40 random"),
