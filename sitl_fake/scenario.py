@@ -122,7 +122,7 @@ class Scenario:
         if self.slots:
             if len(self.slots) < n:
                 raise ScenarioError(f"scenario has {len(self.slots)} slots for {n} vehicles")
-            raw = list(self.slots[:n])
+            raw = [_slot(s) for s in self.slots[:n]]
         else:
             cols = math.ceil(math.sqrt(n))
             raw = [(-(i // cols) * self.spacing_m, (i % cols) * self.spacing_m, 0.0) for i in range(n)]

@@ -294,3 +294,14 @@ def test_altitude_and_speed_are_reported_consistently():
     speed = sum(math.hypot(m.vx, m.vy) / 100 for m in pos) / len(pos)
     assert abs(speed - sum(m.groundspeed for m in hud) / len(hud)) < 0.3
     assert abs(speed - 5.0) < 1.0  # the default TM_CRUISE_SPD
+
+
+def test_a_hundred_vehicles_all_stream_and_answer():
+    with Gcs() as gcs:
+        with FakeSitl(gcs_config(gcs.port, vehicles=100, speedup=2.0)) as sitl:
+            gcs.sitl = sitl
+            assert sitl.wait_until(3.0, timeout=30)
+            ack = gcs.command(sitl, 100, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            assert len({p["gcs"] for p in sitl.bound_ports.values()}) == 100
+    assert {m.get_srcSystem() for m in gcs.messages("HEARTBEAT")} == set(range(1, 101))
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
