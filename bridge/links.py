@@ -88,6 +88,16 @@ class Link:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def _transmit(self, write, data: bytes) -> bool:
+        """Run write(data), counting what left and what failed."""
+        try:
+            write(data)
+        except OSError:
+            self.send_failures += 1
+            return False
+        self.bytes_out += len(data)
+        return True
+
     def _chunk(self, data: bytes) -> RawChunk:
         self.chunks_in += 1
         self.bytes_in += len(data)
@@ -154,13 +164,7 @@ class UdpLink(Link):
         if addr is None:
             self.send_failures += 1
             return False
-        try:
-            self.sock.sendto(data, addr)
-        except OSError:
-            self.send_failures += 1
-            return False
-        self.bytes_out += len(data)
-        return True
+        return self._transmit(lambda d: self.sock.sendto(d, addr), data)
 
     def close(self) -> None:
         self.sock.close()
@@ -253,14 +257,10 @@ class TcpLink(Link):
         if self.sock is None:
             self.send_failures += 1
             return False
-        try:
-            self.sock.sendall(data)
-        except OSError:
-            self.send_failures += 1
-            self._drop()
-            return False
-        self.bytes_out += len(data)
-        return True
+        if self._transmit(self.sock.sendall, data):
+            return True
+        self._drop()
+        return False
 
     def close(self) -> None:
         for s in (self.sock, self.server):
@@ -312,13 +312,7 @@ class SerialLink(Link):
         return [self._chunk(data)] if data else []
 
     def send(self, data: bytes, sysid: int | None = None) -> bool:
-        try:
-            os.write(self.fd, data)
-        except OSError:
-            self.send_failures += 1
-            return False
-        self.bytes_out += len(data)
-        return True
+        return self._transmit(lambda d: os.write(self.fd, d), data)
 
     def close(self) -> None:
         try:
