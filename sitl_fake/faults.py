@@ -83,6 +83,8 @@ class FaultSchedule:
 
     def advance(self, t: float) -> list[tuple[str, FaultSpec]]:
         """Bring `active` up to time t; returns the ("onset" | "end", spec) transitions, in order."""
+        if not self.specs:
+            return []
         events = []
         for spec in self.specs:
             running = self.active.get(spec.kind) is spec
@@ -95,5 +97,7 @@ class FaultSchedule:
         return events
 
     def magnitude(self, kind: str) -> float | None:
+        if not self.active:
+            return None
         spec = self.active.get(kind)
         return None if spec is None else spec.magnitude

@@ -75,16 +75,13 @@ def decode_value(spec: ParamSpec, wire_value: float, wire_type: int) -> float:
     return float(wire_value)
 
 
-class ParamStore:
-    """One vehicle's parameter values, in the fixed order PARAM_VALUE indexes them."""
+class ParamStore(dict):
+    """One vehicle's parameter values by name (a dict, read every physics step); writes go through set()."""
 
     def __init__(self, overrides: dict[str, float] | None = None):
-        self.values: dict[str, float] = {spec.name: float(spec.default) for spec in SPECS}
+        super().__init__((spec.name, float(spec.default)) for spec in SPECS)
         for name, value in (overrides or {}).items():
-            self.values[name] = self._checked(name, value)
-
-    def __getitem__(self, name: str) -> float:
-        return self.values[name]
+            dict.__setitem__(self, name, self._checked(name, value))
 
     @staticmethod
     def _checked(name: str, value: float) -> float:
@@ -99,12 +96,14 @@ class ParamStore:
 
     def set(self, name: str, value: float) -> float:
         """Set a writable parameter, clamped to its range; returns the value now held."""
-        if name in READ_ONLY:
-            return self.values[name]
-        self.values[name] = self._checked(name, value)
-        return self.values[name]
+        if name not in READ_ONLY:
+            dict.__setitem__(self, name, self._checked(name, value))
+        return self[name]
+
+    def __setitem__(self, name: str, value: float) -> None:
+        raise TypeError("use ParamStore.set(), which checks and clamps the value")
 
     def param_value(self, index: int) -> tuple:
         """PARAM_VALUE field values for the parameter at `index`."""
         spec = SPECS[index]
-        return (spec.name.encode(), encode_value(spec, self.values[spec.name]), spec.mav_type, len(SPECS), index)
+        return (spec.name.encode(), encode_value(spec, self[spec.name]), spec.mav_type, len(SPECS), index)
