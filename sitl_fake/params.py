@@ -38,7 +38,7 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("RTL_RETURN_ALT", 30, 2, 150, "height above home at which RTL flies back, m"),
     ParamSpec("COM_DISARM_LAND", 2, 0, 20, "disarm this long after landing, s"),
     ParamSpec("MPC_XY_CRUISE", 5, 0.5, 20, "horizontal speed of hold/RTL manoeuvres, m/s"),
-    ParamSpec("MPC_XY_VEL_MAX", 12, 0.5, 20, "horizontal speed limit, m/s"),
+    ParamSpec("MPC_XY_VEL_MAX", 14, 0.5, 20, "horizontal speed limit, m/s (PX4: 12; 14 leaves room to keep formation at 12)"),
     ParamSpec("MPC_ACC_HOR", 4, 0.5, 15, "horizontal acceleration limit, m/s^2"),
     ParamSpec("MPC_Z_VEL_MAX_UP", 3, 0.5, 8, "climb rate limit, m/s"),
     ParamSpec("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4, "descent rate limit, m/s"),

@@ -305,3 +305,18 @@ def test_a_hundred_vehicles_all_stream_and_answer():
             assert len({p["gcs"] for p in sitl.bound_ports.values()}) == 100
     assert {m.get_srcSystem() for m in gcs.messages("HEARTBEAT")} == set(range(1, 101))
     assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def test_a_client_that_talks_first_gets_the_stream():
+    """Like PX4: no configured destination, but a udpout-style client that sends a HEARTBEAT is streamed to."""
+    with Gcs() as gcs:
+        cfg = SitlConfig(vehicles=2, speedup=10.0, gcs_port=None, api_port=None, bind_gcs=0, bind_api=0)
+        with FakeSitl(cfg) as sitl:
+            gcs.sitl = sitl
+            sitl.wait_until(2.0)
+            assert not gcs.received
+            gcs.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), sitl.bound_ports[2]["gcs"])
+            since = sitl.sim_time
+            sitl.wait_until(since + 3.0)
+    assert {m.get_srcSystem() for m in gcs.messages(since=since)} == {2}
+    assert gcs.messages("GLOBAL_POSITION_INT", since=since)
