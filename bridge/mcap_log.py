@@ -150,6 +150,7 @@ class Recorder:
         self._closed = False
         if metadata:
             self._writer.add_metadata("run", {str(k): str(v) for k, v in metadata.items()})
+        self._file.flush()  # from now on the file on disk is a readable MCAP prefix
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
         self._flusher.start()

@@ -21,6 +21,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from bridge.commands import UsageError, command
 from bridge.ingest import Ingest, IngestConfig
@@ -103,13 +104,39 @@ def open_port_block(n: int, host: str = "127.0.0.1") -> tuple[int, list[Link]]:
     raise LinkError(f"no block of {n} free UDP ports found on {host}")
 
 
-def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int) -> subprocess.Popen:
-    """The bundled fake SITL as a child process that dies with us (Linux: PR_SET_PDEATHSIG)."""
+@dataclass
+class SitlChild:
+    """The bundled fake SITL as a child process; its stderr is kept in `log`, shown only if it fails."""
+
+    proc: subprocess.Popen
+    log: BinaryIO
+
+    def stop(self) -> None:
+        """Stop it; if it had died by itself, show the last line it wrote."""
+        died = self.proc.poll()
+        if died is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        elif died != 0:
+            self.log.seek(0)
+            lines = self.log.read().decode(errors="replace").strip().splitlines()
+            print(f"warning: the fake SITL exited with status {died}" + (f": {lines[-1]}" if lines else ""),
+                  file=sys.stderr)
+        self.log.close()
+
+
+def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int) -> SitlChild:
+    """Start the fake SITL, sending vehicle i's API stream to api_port + i; it dies with us
+    (Linux: PR_SET_PDEATHSIG), so a recorder killed hard leaves no simulator behind."""
     cmd = [sys.executable, "-m", "sitl_fake.cli", "--vehicles", str(vehicles), "--speedup", str(speedup),
            "--seed", str(seed), "--host", "127.0.0.1", "--api-port", str(api_port), "--no-gcs-stream",
            "--bind-api", "0", "--bind-gcs", "0", "--no-truth", "--log-level", "WARNING"]
-    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=tempfile.TemporaryFile(),
-                            preexec_fn=_die_with_parent)
+    log = tempfile.TemporaryFile()
+    return SitlChild(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=log, preexec_fn=_die_with_parent), log)
 
 
 def _die_with_parent() -> None:
@@ -117,25 +144,6 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass  # not Linux: the child is stopped in `finally` instead
-
-
-def _stop_child(child: subprocess.Popen) -> None:
-    """Stop the fake SITL; if it had died by itself, show the last line it wrote (kept until now so
-    its log does not mix with ours)."""
-    died = child.poll()
-    if died is None:
-        child.terminate()
-        try:
-            child.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
-    elif died != 0:
-        child.stderr.seek(0)
-        lines = child.stderr.read().decode(errors="replace").strip().splitlines()
-        print(f"warning: the fake SITL exited with status {died}" + (f": {lines[-1]}" if lines else ""),
-              file=sys.stderr)
-    child.stderr.close()
 
 
 def _status(elapsed: float, summary: RecordSummary, ingest: Ingest) -> None:
@@ -158,7 +166,9 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_log_path()
     if args.out is not None and args.out.exists():
         raise UsageError(f"{args.out} exists; choose another --out")
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM finishes the file like Ctrl-C
+    # SIGTERM finishes the file as Ctrl-C does; SIGINT explicitly too, since a shell's background
+    # job starts with SIGINT ignored
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     child = None
     links = LinkSet()
     try:
@@ -183,9 +193,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if child is not None:
-            _stop_child(child)
+            child.stop()
         links.close()
     robots = ", ".join(f"uav{s}" for s in sorted(ingest.robots)) or "no robots"
     print(f"{out}: {counts.get('/mavlink/rx', 0)} chunks in {summary.seconds:.1f} s ({robots}; "

@@ -1,0 +1,258 @@
+"""The bridge's trust-monitor subcommands as a user runs them: record, inspect, export-tlog, recover."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common as mavlink2
+
+from bridge.frames import RawChunk
+from bridge.mcap_log import McapRawReader, Recorder
+from bridge.replay import open_log
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+CLI = [sys.executable, "-m", "trust_monitor.cli"]
+_gcs = mavlink2.MAVLink(None, srcSystem=250, srcComponent=190)
+SENT = _gcs.command_long_encode(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0).pack(_gcs)  # hold, as the bridge sends it
+
+
+def tm(*args, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+@pytest.fixture
+def vtol_mcap(tlog_dir, tmp_path) -> Path:
+    """The real ArduPlane log as one of our MCAP recordings, plus one command the bridge 'sent'."""
+    path = tmp_path / "vtol.mcap"
+    with Recorder(path) as rec:
+        for i, chunk in enumerate(open_log(tlog_dir / "arduplane_sitl_vtol.tlog")):
+            rec.write_raw(chunk)
+            if i == 1000:
+                rec.write_raw(RawChunk(chunk.link, chunk.recv_ns, SENT, tx=True))
+    return path
+
+
+# ---- inspect
+
+
+def test_inspect_json_has_the_documented_shape(tlog_dir):
+    out = tm("inspect", tlog_dir / "ardusub_corrupt_packets.tlog", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert {"robots", "others", "bad_frames"} <= report.keys()
+    (robot,) = report["robots"]
+    assert {"sysid", "vehicle_type", "messages", "duration_s", "windows", "loss_pct", "corrupt"} <= robot.keys()
+    assert (robot["sysid"], robot["vehicle_type"]) == (1, "SUBMARINE")
+    assert 300 < robot["duration_s"] < 320 and robot["corrupt"] > 1900 and report["bad_frames"] > 1900
+    others = {(o["sysid"], o["compid"]): o for o in report["others"]}
+    assert others[(255, 190)]["type"] == "GCS" and others[(255, 190)]["messages"] > 7000
+    assert others[(1, 194)]["type"] == "ONBOARD_CONTROLLER"
+    assert all({"sysid", "compid", "type", "messages"} <= o.keys() for o in report["others"])
+
+
+def test_inspect_table_for_an_mcap_recording(vtol_mcap):
+    out = tm("inspect", vtol_mcap)
+    assert out.returncode == 0, out.stderr
+    assert "FIXED_WING" in out.stdout and "mcap" in out.stdout
+    as_json = json.loads(tm("inspect", vtol_mcap, "--json").stdout)
+    assert as_json["sent_chunks"] == 1 and as_json["robots"][0]["windows"] > 150
+    assert as_json["robots"][0]["messages"] == 23_894
+
+
+def test_inspect_reads_a_file_cut_short_and_says_so(vtol_mcap, tmp_path):
+    data = vtol_mcap.read_bytes()
+    short = tmp_path / "short.mcap"
+    short.write_bytes(data[: len(data) * 2 // 3])
+    out = tm("inspect", short, "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["cut_short"] and 0 < report["robots"][0]["messages"] < 23_894
+
+
+# ---- export-tlog
+
+
+def test_export_tlog_is_read_by_mavlogdump(vtol_mcap, tmp_path):
+    out_tlog = tmp_path / "out.tlog"
+    out = tm("export-tlog", vtol_mcap, out_tlog)
+    assert out.returncode == 0, out.stderr
+    assert "23895 frames" in out.stderr  # 23,894 received + the one sent
+    dump = subprocess.run([sys.executable, BIN / "mavlogdump.py", "--types", "GLOBAL_POSITION_INT,HEARTBEAT", out_tlog],
+                          capture_output=True, text=True, timeout=300)
+    assert dump.returncode == 0, dump.stderr
+    lines = dump.stdout.splitlines()
+    gpi = [ln for ln in lines if "GLOBAL_POSITION_INT" in ln]
+    expected = sum(1 for c in McapRawReader(vtol_mcap) if not c.tx and c.data[5] == 33)  # msgid 33, MAVLink1
+    assert len(gpi) == expected > 800
+    assert re.search(r"lat : -?\d+", gpi[0])  # decoded fields, not BAD_DATA
+    assert sum("COMMAND_LONG" in ln for ln in subprocess.run(
+        [sys.executable, BIN / "mavlogdump.py", "--types", "COMMAND_LONG", out_tlog],
+        capture_output=True, text=True, timeout=300).stdout.splitlines()) == 1  # the frame sent
+    rx_only = tmp_path / "rx.tlog"
+    assert tm("export-tlog", vtol_mcap, rx_only, "--rx-only").returncode == 0
+    assert rx_only.stat().st_size == out_tlog.stat().st_size - (8 + len(SENT))
+
+
+def test_export_tlog_refuses_to_overwrite_and_reports_bad_input(vtol_mcap, tmp_path, tlog_dir):
+    target = tmp_path / "x.tlog"
+    target.write_bytes(b"keep me")
+    out = tm("export-tlog", vtol_mcap, target)
+    assert out.returncode == 2 and "exists" in out.stderr and target.read_bytes() == b"keep me"
+    out = tm("export-tlog", tlog_dir / "arduplane_sitl_vtol.tlog", tmp_path / "y.tlog")
+    assert out.returncode == 1 and out.stderr.strip().count("\n") == 0 and "not an MCAP file" in out.stderr
+    assert not (tmp_path / "y.tlog").exists()
+
+
+# ---- recover
+
+
+def test_recover_command_rebuilds_a_cut_file(vtol_mcap, tmp_path):
+    data = vtol_mcap.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    out = tm("recover", cut)
+    assert out.returncode == 0, out.stderr
+    fixed = tmp_path / "cut.recovered.mcap"
+    assert "recovered" in out.stderr and fixed.exists()
+    with open(fixed, "rb") as f:
+        n = make_reader(f).get_summary().statistics.message_count
+    assert n == len(list(McapRawReader(cut))) > 0
+    again = tm("recover", cut)
+    assert again.returncode == 2 and "exists" in again.stderr
+    complete = tm("recover", vtol_mcap, tmp_path / "copy.mcap")
+    assert complete.returncode == 0 and "was complete" in complete.stderr
+
+
+# ---- usage and bad input
+
+
+@pytest.mark.parametrize("args", [
+    ("inspect",), ("export-tlog", "only-one.mcap"), ("recover",), ("record", "--duration", "x"),
+    ("inspect", "a.mcap", "--bogus"),
+])
+def test_bad_usage_exits_2(args):
+    out = tm(*args)
+    assert out.returncode == 2 and "usage:" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("command", ["inspect", "export-tlog", "recover", "record"])
+def test_missing_or_foreign_files_give_one_line(command, tmp_path):
+    if command == "record":
+        out = tm("record", "--connect", tmp_path / "missing.tlog", "--out", tmp_path / "o.mcap")
+    else:
+        out = tm(command, tmp_path / "missing.mcap", *([tmp_path / "o"] if command == "export-tlog" else []))
+    assert out.returncode == 1, out.stderr
+    assert out.stderr.strip().count("\n") == 0 and out.stderr.startswith("error:"), out.stderr
+    if command == "inspect":
+        foreign = tmp_path / "notes.txt"
+        foreign.write_text("not telemetry\n" * 10)
+        out = tm("inspect", foreign)
+        assert out.returncode == 1 and "neither an MCAP file nor a tlog" in out.stderr
+
+
+@pytest.mark.parametrize("command", ["record", "inspect", "export-tlog", "recover"])
+def test_help(command):
+    out = tm(command, "--help")
+    assert out.returncode == 0 and "usage:" in out.stdout and "--" in out.stdout
+
+
+# ---- record
+
+
+def test_record_from_a_file_link_and_a_bad_duration(vtol_mcap, tmp_path):
+    out_path = tmp_path / "again.mcap"
+    out = tm("record", "--connect", vtol_mcap, "--out", out_path)
+    assert out.returncode == 0, out.stderr
+    assert [(c.data, c.tx) for c in McapRawReader(out_path)] == [(c.data, c.tx) for c in McapRawReader(vtol_mcap)]
+    assert tm("record", "--duration", "-3").returncode == 2
+
+
+def sitl_children(api_port: int) -> list[int]:
+    """Pids of fake SITL processes sending to our API port."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"sitl_fake.cli" in cmd and str(api_port).encode() in cmd:
+            pids.append(int(proc.name))
+    return pids
+
+
+def start_record(tmp_path: Path, *extra) -> tuple[subprocess.Popen, Path, int]:
+    """`record` of the fake SITL in a subprocess; returns it once it is receiving, with its API port."""
+    out = tmp_path / "rec.mcap"
+    proc = subprocess.Popen([*CLI, "record", "--vehicles", "3", "--speedup", "5", "--out", str(out), *extra],
+                            stderr=subprocess.PIPE, text=True, cwd=REPO)
+    first = proc.stderr.readline()
+    match = re.search(r"udpin:127\.0\.0\.1:(\d+)", first)
+    assert match, first
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (out.exists() and out.stat().st_size >= 8
+                                               and len(list(McapRawReader(out))) >= 50):
+        time.sleep(0.2)  # the recorder's timer flushes twice a second
+    return proc, out, int(match.group(1))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_record_finishes_the_file_on_sigint_and_sigterm(tmp_path, sig):
+    proc, out, port = start_record(tmp_path)
+    try:
+        assert sitl_children(port), "the fake SITL child is not running"
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped by interrupt" in err and "Traceback" not in err
+    reader = McapRawReader(out)
+    chunks = list(reader)
+    assert reader.cut_short is None and len(chunks) >= 50
+    with open(out, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {"/mavlink/rx", "/uav1/state", "/uav1/location", "/uav3/location"} <= topics
+    time.sleep(0.5)
+    assert sitl_children(port) == []  # the fake SITL was stopped with it
+    report = json.loads(tm("inspect", out, "--json").stdout)
+    assert [r["sysid"] for r in report["robots"]] == [1, 2, 3]
+    assert all(r["vehicle_type"] == "QUADROTOR" and r["loss_pct"] == 0 for r in report["robots"])
+
+
+@pytest.mark.slow
+def test_record_killed_hard_leaves_a_readable_file_and_no_simulator(tmp_path):
+    proc, out, port = start_record(tmp_path)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    deadline = time.monotonic() + 10
+    while sitl_children(port) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert sitl_children(port) == []  # PR_SET_PDEATHSIG took the simulator down too
+    reader = McapRawReader(out)
+    assert len(list(reader)) >= 50 and reader.cut_short
+    fixed = tm("recover", out)
+    assert fixed.returncode == 0, fixed.stderr
+    assert tm("inspect", out.with_suffix(".recovered.mcap")).returncode == 0
+
+
+@pytest.mark.slow
+def test_record_with_duration_ends_by_itself(tmp_path):
+    out = tmp_path / "d.mcap"
+    done = tm("record", "--vehicles", "2", "--speedup", "5", "--duration", "3", "--out", out)
+    assert done.returncode == 0, done.stderr
+    assert "stopped by duration" in done.stderr
+    assert McapRawReader(out).cut_short is None and len(list(McapRawReader(out))) > 0
+    (meta,) = [m.metadata for m in make_reader(open(out, "rb")).iter_metadata()]
+    assert meta["source"] == "fake SITL" and meta["links"].count("udpin:") == 2
+    assert os.path.getsize(out) > 1000
