@@ -29,7 +29,7 @@ KINDS: dict[str, FaultKind] = {
         FaultKind("stall", 0.0, 0.0, 1.0, "factor on the cruise speed; 0 = stops and hovers, the team flies on"),
         FaultKind("gps_glitch", 25.0, 0.0, 1000.0, "m: size of the reported position jumps (3 s of every 6 s)"),
         FaultKind("link_loss", 1.0, 0.0, 1.0, "share of frames lost both ways; 1 = silent"),
-        FaultKind("battery_sag", 8.0, 1.0, 100.0, "factor on the battery drain; cell voltage also sags 0.25 V"),
+        FaultKind("battery_sag", 8.0, 1.0, 20.0, "factor on the battery drain; cell voltage also sags 0.25 V"),
     )
 }
 

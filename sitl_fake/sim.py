@@ -340,6 +340,8 @@ class FakeSitl:
             return dataclasses.replace(self._counters)
 
     def vehicle(self, sysid: int) -> VehicleView:
+        if not 1 <= sysid <= len(self.units):
+            raise KeyError(f"no vehicle with system id {sysid} (there are {len(self.units)})")
         with self._lock:
             return self.units[sysid - 1].vehicle.view(self.t)
 

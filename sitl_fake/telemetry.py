@@ -32,6 +32,11 @@ STREAM_RATES: dict[str, float] = {
 UINT16_MAX, INT16_MAX = 0xFFFF, 0x7FFF
 
 
+def _centiamps(amps: float) -> int:
+    """Current in cA, clipped to the int16 the messages carry."""
+    return min(int(amps * 100), INT16_MAX)
+
+
 def _cdeg(rad: float) -> int:
     """Heading in centidegrees 0..35999."""
     return int(round(math.degrees(rad) * 100.0)) % 36000
@@ -70,7 +75,7 @@ class Telemetry:
                 v.mode.custom_mode, status, 3)
 
     def sys_status(self, v: Vehicle, t: float) -> tuple:
-        return (px4.SENSORS, px4.SENSORS, px4.SENSORS, 250, int(v.voltage * 1000), int(v.current * 100),
+        return (px4.SENSORS, px4.SENSORS, px4.SENSORS, 250, int(v.voltage * 1000), _centiamps(v.current),
                 int(v.remaining * 100), 0, 0, 0, 0, 0, 0, 0, 0, 0)
 
     def system_time(self, v: Vehicle, t: float) -> tuple:
@@ -115,7 +120,7 @@ class Telemetry:
         state = (mavlink.MAV_BATTERY_CHARGE_STATE_OK, mavlink.MAV_BATTERY_CHARGE_STATE_LOW,
                  mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL, mavlink.MAV_BATTERY_CHARGE_STATE_EMERGENCY)[v.warned]
         return (0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, INT16_MAX, per_cell[:10],
-                int(v.current * 100), int(v.consumed_mah), -1, int(left * 100), seconds, state,
+                _centiamps(v.current), int(v.consumed_mah), -1, int(left * 100), seconds, state,
                 [c if c != UINT16_MAX else 0 for c in per_cell[10:]], 0, 0)
 
     def home_position(self, v: Vehicle, t: float) -> tuple:

@@ -187,6 +187,7 @@ class Vehicle:
             return RESULT.MAV_RESULT_DENIED
         height = self.params["MIS_TAKEOFF_ALT"] if height is None else height
         self.takeoff_d = self.home[2] - min(max(height, 0.5), 500.0)
+        self.hold_ref = (self.n, self.e, self.d)
         self.mode = FlightMode.TAKEOFF
         self.landed = False
         self.notify("Takeoff detected")
@@ -408,7 +409,7 @@ class Vehicle:
         self.current = current
         self.consumed_mah += current * dt / 3.6
         cell = self._cell_voltage(self.remaining) - 0.004 * current - (0.25 if sag is not None else 0.0)
-        self.voltage = cell * self.params["BAT1_N_CELLS"]
+        self.voltage = max(cell, 0.0) * self.params["BAT1_N_CELLS"]
         self._battery_failsafe()
 
     def _battery_failsafe(self) -> None:

@@ -141,3 +141,35 @@ def test_sway_amplitude_inverts_the_circular_variance():
         assert abs(1 - j0(a) - h) < 1e-6
         phase = np.linspace(0, 2 * math.pi, 10_000, endpoint=False)  # a whole sway, sampled evenly
         assert abs(1 - abs(np.exp(1j * a * np.sin(phase)).mean()) - h) < 1e-3
+
+
+def test_random_parameters_faults_and_commands_never_break_the_model():
+    """Fuzz, bounded: random parameter values over their whole ranges, every fault kind, random commands
+    with hostile numbers; the model keeps stepping and every message it emits still packs."""
+    from sitl_fake.faults import KINDS
+    from sitl_fake.params import SPECS
+    from sitl_fake.signing import UNSIGNED
+
+    commands = [400, 22, 21, 20, 176, 300, 193, 17, 178, 511, 510, 512, 520, 410, 31000]
+    numbers = [0.0, 1.0, -1.0, 4.0, 3.0, 5.0, 21196.0, 1e9, -1e9, float("nan"), float("inf"), 2.5, 30.0, 33.0]
+    for seed in range(6):
+        rng = random.Random(seed)
+        params = {s.name: rng.uniform(s.lo, s.hi) for s in SPECS if s.name not in ("MAV_SYS_ID", "FORM_SLOT_N", "FORM_SLOT_E")}
+        faults = tuple(f"{rng.randint(1, 3)}:{kind}@{rng.uniform(0, 20):.1f}:{rng.uniform(k.lo, k.hi):.2f}"
+                       + (f"+{rng.uniform(1, 10):.1f}" if rng.random() < 0.5 else "")
+                       for kind, k in KINDS.items())
+        scenario = Scenario(team_params=params, then=rng.choice(["return", "hold", "patrol"]), dwell_s=1.0)
+        sitl = FakeSitl(SitlConfig(vehicles=3, seed=seed, scenario=scenario, faults=faults))
+        for step in range(1200):
+            sitl._step(0.05)
+            if step % 20 == 0:
+                unit = rng.choice(sitl.units)
+                p = [rng.choice(numbers) for _ in range(7)]
+                msg = mavlink2.MAVLink_command_long_message(unit.vehicle.sysid, 1, rng.choice(commands), 0, *p)
+                msg._header = mavlink2.MAVLink_header(msg.id, srcSystem=255, srcComponent=190)
+                for name, values in unit.dispatcher.handle(msg, UNSIGNED, sitl.t):
+                    assert unit.framer.frame(name, values)
+        for unit in sitl.units:
+            v = unit.vehicle.view(sitl.t)
+            assert all(math.isfinite(x) for x in (*v.pos_ned, *v.vel_ned, v.yaw, v.roll, v.pitch, v.voltage))
+            assert v.pos_ned[2] <= 1e-9  # never below the ground
