@@ -13,7 +13,9 @@ Prints, from one run:
    at real-time pace to ten ports (the PX4 layout, vehicles above 9 share the last); this process reads
    them with a LinkSet and feeds an Ingest. Prints the CPU share of this process (CPU-seconds per
    second, 1.0 = one core) and the latency from a frame's arrival (its receive stamp) to the window
-   it completes being available to listeners, p50/p99.
+   it completes being available to listeners, p50/p99. Run twice: vehicles sampled at the same
+   instants (a simulator's lockstep; the team's positions are interpolated once per instant), and
+   with staggered sample instants (independent vehicles; every robot's instants are interpolated).
 
 `SimVehicle` encodes one vehicle's telemetry with pymavlink; `team_stream` flies a team in formation.
 Tests use them to build traffic with exactly the faults they need.
@@ -103,17 +105,21 @@ def formation_slot(i: int, vehicles: int, radius: float = 30.0) -> tuple[float, 
 
 
 def team_stream(vehicles: int = 6, seconds: float = 60.0, rate_hz: float = 10.0,
-                start_ns: int = int(START_UNIX_S * 1e9), links: int | None = None) -> Iterator[RawChunk]:
+                start_ns: int = int(START_UNIX_S * 1e9), links: int | None = None,
+                stagger_ms: int = 0) -> Iterator[RawChunk]:
     """A team flying a 300 m circle at 8 m/s in a ring formation, as the bridge receives it.
 
     Vehicle i (sysid i+1) booted 7.3·i s before the start; it sends GLOBAL_POSITION_INT and ATTITUDE
     at `rate_hz`, HEARTBEAT, SYSTEM_TIME and status at 1 Hz, HOME_POSITION first. One datagram per
     frame on link `udpin:127.0.0.1:{14540 + min(i, links - 1)}` (default: a link per vehicle).
+    All vehicles sample at the same instants (as one simulator steps them), unless `stagger_ms`
+    shifts vehicle i's samples by i·stagger_ms (modulo the sample period), as independent clocks do.
     """
     links = links or vehicles
     sims = [SimVehicle(i + 1, boot_unix_s=START_UNIX_S - 7.3 * i) for i in range(vehicles)]
     names = [f"udpin:127.0.0.1:{14540 + min(i, links - 1)}" for i in range(vehicles)]
     period_ns = int(1e9 / rate_hz)
+    period_ms = max(1, int(1000 / rate_hz))
     per_status = max(1, int(rate_hz))
     radius, speed = 300.0, 8.0
     for tick in range(int(seconds * rate_hz)):
@@ -123,7 +129,7 @@ def team_stream(vehicles: int = 6, seconds: float = 60.0, rate_hz: float = 10.0,
         vel = (speed * math.cos(ang), speed * math.sin(ang), 0.0)
         yaw = math.atan2(vel[1], vel[0])
         for i, sim in enumerate(sims):
-            t_ms = int(round((START_UNIX_S + t - sim.boot_unix_s) * 1000))
+            t_ms = int(round((START_UNIX_S + t - sim.boot_unix_s) * 1000)) + (i * stagger_ms) % period_ms
             slot = formation_slot(i, vehicles)
             frames = [sim.position(t_ms, tuple(c + s for c, s in zip(centre, slot)), vel, yaw),
                       sim.attitude(t_ms, yaw)]
@@ -208,7 +214,7 @@ class _Latency:
         self.samples_ms.append((time.time_ns() - self.current_recv_ns) / 1e6)
 
 
-def bench_live(vehicles: int, seconds: float) -> None:
+def bench_live(vehicles: int, seconds: float, stagger_ms: int) -> None:
     from bridge.ingest import Ingest
     from bridge.links import LinkSet, open_link
 
@@ -223,7 +229,7 @@ def bench_live(vehicles: int, seconds: float) -> None:
     start = int(START_UNIX_S * 1e9)
     index = {f"udpin:127.0.0.1:{14540 + i}": i for i in range(nports)}
     plan = [(c.recv_ns - start, index[c.link], c.data)
-            for c in team_stream(vehicles, seconds, links=nports)]
+            for c in team_stream(vehicles, seconds, links=nports, stagger_ms=stagger_ms)]
     ctx = multiprocessing.get_context("spawn")
     ready, go = ctx.Event(), ctx.Event()
     sender = ctx.Process(target=_send_paced, args=(plan, ports, ready, go), daemon=True)
@@ -249,8 +255,9 @@ def bench_live(vehicles: int, seconds: float) -> None:
     links.close()
     sender.join()
     lost = len(plan) - frames
-    print(f"2. live: {vehicles} vehicles at 10 Hz over UDP, {seconds:.0f} s, {len(plan)} datagrams "
-          f"({len(plan) / seconds:.0f}/s), {len(ing.robots)} robots seen, {lost} datagrams not read")
+    clocks = f"sample instants staggered {stagger_ms} ms a vehicle" if stagger_ms else "sampled in lockstep"
+    print(f"2. live: {vehicles} vehicles at 10 Hz over UDP ({clocks}), {seconds:.0f} s, {len(plan)} "
+          f"datagrams ({len(plan) / seconds:.0f}/s), {len(ing.robots)} robots seen, {lost} datagrams not read")
     print(f"   bridge process CPU: {cpu:.2f} s in {wall:.2f} s wall = {cpu / wall:.1%} of one core "
           f"(target: fits one core)")
     if lat.samples_ms:
@@ -266,13 +273,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--live-vehicles", type=int, default=100)
     ap.add_argument("--live-seconds", type=float, default=20.0)
+    ap.add_argument("--stagger-ms", type=int, nargs="+", default=[0, 7],
+                    help="live runs with vehicle i's samples shifted by i*N ms (0: lockstep, as in a simulator)")
     args = ap.parse_args(argv)
     if min(args.vehicles, args.repeats, args.live_vehicles) < 1 or min(args.seconds, args.live_seconds) <= 0:
         ap.error("counts and durations must be positive")
     print(f"bridge ingest benchmark (python {sys.version.split()[0]}, {multiprocessing.cpu_count()} cores; "
           "figures are noisy on a shared machine)")
     bench_rate(args.vehicles, args.seconds, args.repeats)
-    bench_live(args.live_vehicles, args.live_seconds)
+    for stagger in args.stagger_ms:
+        bench_live(args.live_vehicles, args.live_seconds, stagger)
     return 0
 
 

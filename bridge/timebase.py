@@ -62,7 +62,7 @@ class VehicleClock:
         self.epoch = 0  # boots seen after the first
         self.wraps = 0
         self.jumps = 0
-        self.offset_s: float | None = None  # team_s = boot_s + offset_s, current epoch
+        self.offset_us: int | None = None  # team time = time_boot + offset, µs, current epoch
         self.source: str | None = None  # "system_time" | "first_receipt"
         self.vehicle_s = 0.0  # monotonic vehicle time of the latest observation
         self._last_ms: int | None = None  # latest unwrapped time_boot_ms of this epoch
@@ -109,19 +109,19 @@ class VehicleClock:
         """SYSTEM_TIME from the vehicle (call `observe(t_ms, ...)` first)."""
         if time_unix_usec < _VALID_UNIX_US or self._last_ms is None:
             return None
-        offset = time_unix_usec / 1e6 - self._unwrap(t_ms) / 1000.0
+        offset = time_unix_usec - self._unwrap(t_ms) * 1000
         if self.source == "system_time":
-            if abs(offset - self.offset_s) > self.config.jump_s:
+            if abs(offset - self.offset_us) > self.config.jump_s * 1e6:
                 self.jumps += 1
                 return Event.JUMP
             return None
         realign = self.source is not None
-        self.offset_s, self.source = offset, "system_time"
+        self.offset_us, self.source = offset, "system_time"
         return Event.REALIGN if realign else None
 
     @property
     def aligned(self) -> bool:
-        return self.offset_s is not None
+        return self.offset_us is not None
 
     @property
     def suspect_duplicate(self) -> bool:
@@ -136,30 +136,30 @@ class VehicleClock:
 
     def team_s(self, t_ms: int) -> float | None:
         """Team time of a time_boot_ms of the current epoch, or None while not aligned."""
-        if self.offset_s is None:
+        if self.offset_us is None:
             return None
-        return self._unwrap(t_ms) / 1000.0 + self.offset_s
+        return self._team(self._unwrap(t_ms))
 
     def stamp(self, t_ms: int, row: tuple) -> list[tuple[float, tuple]]:
         """Give a sample its team time. Until the clock is aligned, samples wait here; the call that
         aligns it (after `align_wait_s` without SYSTEM_TIME) returns them all, oldest first."""
-        if self.offset_s is None and self._first_ms is not None:
+        if self.offset_us is None and self._first_ms is not None:
             if (self._unwrap(t_ms) - self._first_ms) / 1000.0 >= self.config.align_wait_s:
                 self._align_on_receipt()
-        if self.offset_s is None:
+        if self.offset_us is None:
             if len(self._pending) == self._pending.maxlen:
                 self.dropped_pending += 1
             self._pending.append((self._unwrap(t_ms), row))
             return []
         out = self.release()
-        out.append((self._unwrap(t_ms) / 1000.0 + self.offset_s, row))
+        out.append((self._team(self._unwrap(t_ms)), row))
         return out
 
     def release(self) -> list[tuple[float, tuple]]:
         """Samples held for alignment that can now be stamped (empty while not aligned)."""
-        if self.offset_s is None or not self._pending:
+        if self.offset_us is None or not self._pending:
             return []
-        out = [(ms / 1000.0 + self.offset_s, row) for ms, row in self._pending]
+        out = [(self._team(ms), row) for ms, row in self._pending]
         self._pending.clear()
         return out
 
@@ -171,9 +171,13 @@ class VehicleClock:
     @property
     def waiting(self) -> bool:
         """Samples are held until the clock is aligned."""
-        return self.offset_s is None and bool(self._pending)
+        return self.offset_us is None and bool(self._pending)
 
     # ---- internals
+
+    def _team(self, ms: int) -> float:
+        # in integer µs, so vehicles sampled at one instant get the very same float
+        return (ms * 1000 + self.offset_us) / 1e6
 
     def _unwrap(self, t_ms: int) -> int:
         ms = self._wrap_base + t_ms
@@ -186,7 +190,7 @@ class VehicleClock:
         self._last_ms = self._first_ms = t_ms
         self._first_recv_ns = recv_ns
         self._epoch_base_s = self.vehicle_s
-        self.offset_s = self.source = None
+        self.offset_us = self.source = None
 
     def _reboot(self, t_ms: int, recv_ns: int) -> None:
         self.dropped_pending += len(self._pending)  # at most align_wait_s of a boot that never aligned
@@ -196,5 +200,5 @@ class VehicleClock:
         self._start_epoch(t_ms, recv_ns)
 
     def _align_on_receipt(self) -> None:
-        self.offset_s = self._first_recv_ns / 1e9 - self._first_ms / 1000.0
+        self.offset_us = self._first_recv_ns // 1000 - self._first_ms * 1000
         self.source = "first_receipt"

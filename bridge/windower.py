@@ -206,26 +206,47 @@ class Windower:
             return []
         team = tuple(s for s, tr in sorted(self.tracks.items()) if tr.has_sample(t_start, t_end))
         rows = [self.tracks[s].buf[slice(*spans[s])].copy() for s in emit]  # (T, 1 + C) each
+        for r in rows:
+            r.flags.writeable = False
         union = np.concatenate([r[:, 0] for r in rows])
-        team_pos = np.empty((3, len(team), len(union)))  # axis order for contiguous writes
+        # Robots of one simulation (or a lockstep SITL) share sample instants: then each instant is
+        # interpolated once and windows at the same instants share one array. Otherwise each window's
+        # team positions are a slice of one block. Either way (R, instants, 3), read-only.
+        times, at_time = np.unique(union, return_inverse=True)
+        lockstep = 2 * len(times) <= len(union)
+        if not lockstep:
+            times = union
+        team_pos = np.empty((len(team), len(times), 3))
         for j, s in enumerate(team):
-            self._positions_at(self.tracks[s], union, t_start, t_end, team_pos[:, j, :])
+            self._positions_at(self.tracks[s], times, t_start, t_end, team_pos[j])
+        team_pos.flags.writeable = False
         slots = [self.slot_of(s) for s in team]
         slots_ned = None if all(x is None for x in slots) else np.array(
             [x if x is not None else (np.nan, np.nan, np.nan) for x in slots], dtype=float)
+        if slots_ned is not None:
+            slots_ned.flags.writeable = False
+        shared: dict[bytes, np.ndarray] = {}
         out, at = [], 0
         for s, r in zip(emit, rows):
-            n = len(r)
+            if lockstep:
+                idx = at_time[at : at + len(r)]
+                key = idx.tobytes()
+                if key not in shared:
+                    shared[key] = team_pos[:, idx, :].transpose(1, 0, 2)
+                    shared[key].flags.writeable = False
+                team_view = shared[key]
+            else:
+                team_view = team_pos[:, at : at + len(r), :].transpose(1, 0, 2)
+            at += len(r)
             out.append(Window(
                 sysid=s, t_start=t_start, t_end=t_end, t=r[:, 0], pos_ned=r[:, 1:4], vel_ned=r[:, 4:7],
-                heading=r[:, 7], team_sysids=team, team_pos_ned=team_pos[:, :, at : at + n].transpose(2, 1, 0),
+                heading=r[:, 7], team_sysids=team, team_pos_ned=team_view,
                 slots_ned=slots_ned, extra={name: r[:, 1 + i] for name, i in _EXTRA_AT.items()}))
-            at += n
         self.emitted += len(out)
         return out
 
     def _positions_at(self, tr: Track, u: np.ndarray, t_start: float, t_end: float, out: np.ndarray) -> None:
-        """Write tr's positions at times u (n,) into out (3, n): linear between samples, NaN across
+        """Write tr's positions at times u (n,) into out (n, 3): linear between samples, NaN across
         gaps longer than max_gap_s and outside the samples."""
         g = self.config.max_gap_s
         i0, i1 = tr.span(t_start - g, t_end + g)
@@ -235,12 +256,11 @@ class Windower:
             out[:] = np.nan
             return
         for c in range(3):
-            out[c] = np.interp(u, tj, tr.buf[i0:i1, 1 + c])
-        outside = (u < tj[0]) | (u > tj[-1])
+            out[:, c] = np.interp(u, tj, tr.buf[i0:i1, 1 + c], left=np.nan, right=np.nan)
         if len(tj) > 1 and (np.diff(tj) > g).any():
             idx = np.searchsorted(tj, u, side="right").clip(1, len(tj) - 1)
-            outside |= ((tj[idx] - tj[idx - 1]) > g) & (u != tj[idx - 1])  # a sample itself is known
-        out[:, outside] = np.nan
+            gap = ((tj[idx] - tj[idx - 1]) > g) & (u != tj[idx - 1])  # a sample itself is known
+            out[gap] = np.nan
 
     def _trim(self) -> None:
         """Drop samples no robot's next window can use."""
