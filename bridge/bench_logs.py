@@ -28,6 +28,7 @@ from pathlib import Path
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink2
 
+from bridge.bench_ingest import bare_parse
 from bridge.frames import RawChunk
 from bridge.ingest import Ingest, IngestConfig
 from bridge.mcap_log import RX_TOPIC, McapRawReader, Recorder, RecorderConfig
@@ -124,17 +125,11 @@ def write_recording(path: Path, vehicles: int, duration_s: float, bundle: bool =
 
 
 def bare_read_parse(path: Path) -> int:
-    """mcap library reader + pymavlink parse_buffer per raw message; returns frames parsed."""
-    parsers: dict[int, mavlink2.MAVLink] = {}
-    n = 0
+    """mcap library reader + pymavlink parse_buffer per raw message (one parser per link, as
+    bench_ingest's bare parse); returns frames parsed."""
     with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=[RX_TOPIC]):
-            mav = parsers.get(channel.id)
-            if mav is None:
-                mav = parsers[channel.id] = mavlink2.MAVLink(None)
-                mav.robust_parsing = True
-            n += len(mav.parse_buffer(message.data) or ())
-    return n
+        return bare_parse(RawChunk(channel.metadata.get("link", ""), message.log_time, message.data)
+                          for _, channel, message in make_reader(f).iter_messages(topics=[RX_TOPIC]))
 
 
 def bare_read(path: Path) -> int:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import struct
 import threading
 import time
@@ -286,6 +287,7 @@ _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size,
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
+_MAX_CHUNK = 1 << 32  # as the mcap library's record size limit
 _DECOMPRESS = {
     "": lambda data, size: data,
     "zstd": lambda data, size: zstandard.decompress(data, size),
@@ -326,29 +328,32 @@ class McapRawReader:
     def __iter__(self) -> Iterator[RawChunk]:
         channels: dict[int, RawChannel | None] = {}
         with open(self.path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
             f.seek(len(MAGIC))
             read = f.read
             while True:
+                at = f.tell()
                 head = read(9)
                 if len(head) < 9:
-                    self._stop(f"file ends at byte {f.tell()} without a footer (the writer did not finish)")
+                    self._stop(f"file ends at byte {at} without a footer (the writer did not finish)")
                     return
                 op, length = _RECORD.unpack(head)
-                body = read(length)
-                if len(body) < length:
-                    self._stop(f"last record (opcode {op:#x}) cut short at byte {f.tell()}")
+                if length > size - at - 9:
+                    self._stop(f"record at byte {at} (opcode {op:#x}) runs past the end of the file")
                     return
-                if op == Opcode.CHUNK:
-                    try:
+                body = read(length)
+                try:
+                    if op == Opcode.CHUNK:
                         records = self._chunk_records(body)
-                    except (ValueError, struct.error, zstandard.ZstdError, RuntimeError) as err:
-                        self._stop(f"damaged chunk at byte {f.tell() - length}: {err}")
+                        self.chunks += 1
+                        yield from self._messages(records, channels)
+                    elif op in (Opcode.CHANNEL, Opcode.MESSAGE):
+                        yield from self._messages(head + body, channels)
+                    elif op in (Opcode.DATA_END, Opcode.FOOTER):
                         return
-                    self.chunks += 1
-                    yield from self._messages(records, channels)
-                elif op in (Opcode.CHANNEL, Opcode.MESSAGE):
-                    yield from self._messages(head + body, channels)
-                elif op in (Opcode.DATA_END, Opcode.FOOTER):
+                except (ValueError, struct.error, zstandard.ZstdError, RuntimeError) as err:
+                    # CRC failures, bad compression, records that do not parse: damage, not a crash
+                    self._stop(f"damaged record at byte {at} (opcode {op:#x}): {err}")
                     return
 
     def _stop(self, why: str) -> None:
@@ -369,6 +374,8 @@ class McapRawReader:
         decompress = _DECOMPRESS.get(compression)
         if decompress is None:
             raise ValueError(f"unsupported compression {compression!r}")
+        if size > _MAX_CHUNK:
+            raise ValueError(f"chunk claims {size} bytes uncompressed")
         data = decompress(body[start : start + dlen], size)
         if crc and zlib.crc32(data) != crc:
             raise ValueError("chunk CRC mismatch")

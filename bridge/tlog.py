@@ -87,7 +87,7 @@ class TlogReader:
                 pos = nxt
                 continue
             last_us = _TS.unpack_from(data, pos)[0]
-            end = min(pos + 8 + frame_length(data, pos + 8), n)
+            end = self._frame_end(data, pos)
             if end < n and not self._starts_record(data, end, last_us):
                 nxt = self._next_record(data, pos + 9, last_us)
                 if nxt < end:  # a record starts inside this frame: its length byte is wrong
@@ -117,6 +117,12 @@ class TlogReader:
             return _TS_MIN_US <= ts <= _TS_MAX_US
         return abs(ts - last_us) <= 3 * 86_400_000_000  # mavutil's tolerance: 3 days
 
+    @staticmethod
+    def _frame_end(data: bytes, pos: int) -> int:
+        """End of the frame of the record at data[pos] (the end of the file if it is cut short there)."""
+        flen = frame_length(data, pos + 8)
+        return len(data) if flen < 0 else min(pos + 8 + flen, len(data))
+
     def _next_record(self, data: bytes, start: int, last_us: int | None) -> int:
         """Offset of the next record at or after start (len(data) if none): a record start whose
         frame is followed by another record start or the end of the file, which random bytes and
@@ -128,7 +134,7 @@ class TlogReader:
                 return n
             cand = min(hits) - 8
             if self._starts_record(data, cand, last_us):
-                end = cand + 8 + frame_length(data, cand + 8)
+                end = self._frame_end(data, cand)
                 if end >= n or self._starts_record(data, end, last_us):
                     return cand
             pos = cand + 1

@@ -4,11 +4,13 @@ from __future__ import annotations
 import random
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.frames import RawChunk
-from bridge.tlog import TlogFormatError, TlogReader, frame_length, read_chunks, write_chunks
+from bridge.tlog import _TS, TlogFormatError, TlogReader, frame_length, read_chunks, write_chunks
 
 
 def telemetry_frames(n: int, sysid: int = 1, v1: bool = False) -> list[bytes]:
@@ -133,3 +135,30 @@ def test_a_file_that_is_not_a_tlog_is_refused(tmp_path):
     empty = tmp_path / "empty.tlog"
     empty.write_bytes(b"")
     assert list(read_chunks(empty)) == []
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(ops=st.lists(st.tuples(st.sampled_from(["flip", "cut", "insert"]), st.floats(0, 1),
+                              st.binary(min_size=1, max_size=40)), min_size=1, max_size=4))
+def test_mutated_tlogs_never_crash_and_lose_no_byte(tmp_path_factory, ops):
+    frames = telemetry_frames(40, sysid=1) + telemetry_frames(10, sysid=2, v1=True)
+    data = original = b"".join(_TS.pack(1_700_000_000_000_000 + i * 100_000) + f for i, f in enumerate(frames))
+    for kind, where, value in ops:
+        pos = int(where * (len(data) - 1)) if data else 0
+        if kind == "flip" and data:
+            data = data[:pos] + bytes([data[pos] ^ (value[0] or 1)]) + data[pos + 1 :]
+        elif kind == "cut":
+            data = data[:pos]
+        else:
+            data = data[:pos] + value + data[pos:]
+    path = tmp_path_factory.mktemp("tlogfuzz") / "m.tlog"
+    path.write_bytes(data)
+    try:
+        reader = TlogReader(path)
+    except TlogFormatError:
+        assert data[:16] != original[:16]  # refused only when the first record is broken
+        return
+    chunks = list(reader)
+    # every byte is accounted for: a record's timestamp, or a chunk handed to the parser
+    assert sum(len(c.data) for c in chunks) + 8 * reader.records == len(data)
+    assert reader.records + reader.garbage_chunks == len(chunks)
