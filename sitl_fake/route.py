@@ -40,6 +40,17 @@ class Route:
         u = (s - self.cum[k]) / seg
         return n0 + u * (n1 - n0), e0 + u * (e1 - e0), (n1 - n0) / seg, (e1 - e0) / seg
 
+    def speed_limit(self, s: float, corner_speed: float, accel: float) -> float:
+        """Fastest speed at distance s that can still slow to `corner_speed` at the next waypoint (0 at a
+        stop) and that could have been reached since the last one, accelerating at `accel`."""
+        k = min(bisect.bisect_right(self.cum, s), len(self.cum) - 1)
+        d_next, d_prev = self.cum[k] - s, s - self.cum[k - 1] if k > 0 else s
+        stops = self.stops
+        v_next = 0.0 if (k == len(self.cum) - 1 or self.cum[k] in stops) else corner_speed
+        v_prev = 0.0 if (k == 0 or self.cum[k - 1] == 0.0 or self.cum[k - 1] in stops) else corner_speed
+        return min(math.sqrt(v_next * v_next + 2 * accel * max(d_next, 0.0)),
+                   math.sqrt(v_prev * v_prev + 2 * accel * max(d_prev, 0.0)))
+
     def next_stop(self, s: float) -> float | None:
         """The first stop at or beyond distance s, if any."""
         k = bisect.bisect_left(self.stops, s - 1e-9)

@@ -4,7 +4,8 @@ From the launch point the team flies street routes (A* on the city grid) to one 
 hovers `dwell_s` at each, then returns and lands, holds, or patrols to fresh random targets. The
 route's progress `s` is the formation centre; each vehicle flies its slot about that point. It
 advances at the median of the mission vehicles' TM_CRUISE_SPD (so one slow or fast vehicle does not
-drag the team) and only while at least one vehicle flies the mission.
+drag the team) and only while at least one vehicle flies the mission; it slows for corners and
+targets (speed profile of the route).
 """
 from __future__ import annotations
 
@@ -18,6 +19,10 @@ from sitl_fake.scenario import Scenario
 
 if TYPE_CHECKING:
     from sitl_fake.vehicle import Vehicle
+
+CORNER_SPEED = 2.0  # m/s through a street corner
+PLAN_ACCEL = 1.5  # m/s^2 of the route's speed profile (below MPC_ACC_HOR, to leave slot keeping room)
+MIN_SPEED = 0.5  # m/s: the profile's floor, so the team always gets going from a stop
 
 
 class TeamTask:
@@ -67,7 +72,9 @@ class TeamTask:
             self.dwell_left -= dt
             self.rate = 0.0
             return
-        speed = statistics.median(flying)
+        # the team slows for corners and stops like a PX4 mission does, but never quite to a standstill
+        limit = self.route.speed_limit(self.s, CORNER_SPEED, PLAN_ACCEL)
+        speed = min(statistics.median(flying), max(limit, MIN_SPEED))
         s = self.s + speed * dt
         stop = self.route.next_stop(self.s + 1e-6)
         if stop is not None and s >= stop:

@@ -19,6 +19,7 @@ from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_fake import FakeSitl, Scenario, SitlConfig
+from sitl_fake.city import CityLayout
 from sitl_fake.telemetry import STREAM_RATES
 
 
@@ -320,3 +321,31 @@ def test_a_client_that_talks_first_gets_the_stream():
             sitl.wait_until(since + 3.0)
     assert {m.get_srcSystem() for m in gcs.messages(since=since)} == {2}
     assert gcs.messages("GLOBAL_POSITION_INT", since=since)
+
+
+def test_pause_resume_and_change_speed_of_the_team_task():
+    with Gcs() as gcs:
+        straight = Scenario(targets=((0.0, 800.0),), then="hold", city=CityLayout(blocks_n=2, blocks_e=16, closed_fraction=0))
+        with FakeSitl(gcs_config(gcs.port, vehicles=2, speedup=20.0, scenario=straight)) as sitl:
+            gcs.sitl = sitl
+            assert sitl.wait_until(25.0, timeout=30)  # cruising east at the default 5 m/s
+            for sysid in (1, 2):
+                ack = gcs.command(sitl, sysid, mavlink.MAV_CMD_DO_CHANGE_SPEED, 1, 9.0, -1)
+                assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+            assert gcs.command(sitl, 2, mavlink.MAV_CMD_DO_PAUSE_CONTINUE, 0).result == mavlink.MAV_RESULT_ACCEPTED
+            paused_at = sitl.vehicle(2).pos_ned
+            t = sitl.sim_time
+            sitl.wait_until(t + 15.0)
+            held = sitl.vehicle(2)
+            assert held.mode.name == "HOLD" and math.dist(held.pos_ned, paused_at) < 10.0
+            assert gcs.command(sitl, 2, mavlink.MAV_CMD_DO_PAUSE_CONTINUE, 1).result == mavlink.MAV_RESULT_ACCEPTED
+            assert sitl.vehicle(2).mode.name == "MISSION"
+            t_resume = sitl.sim_time
+            sitl.wait_until(t_resume + 20.0)
+            rejoined = sitl.vehicle(2)
+    fast = [math.hypot(m.vx, m.vy) / 100 for tm, m in gcs.received
+            if t + 5 < tm < t + 15 and m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 1]
+    assert abs(sum(fast) / len(fast) - 9.0) < 0.5  # the team flies at the new speed
+    beats = {m.custom_mode for tm, m in gcs.received if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2}
+    assert {0x03040000, 0x04040000} <= beats  # HOLD and MISSION seen on the wire
+    assert rejoined.mode.name == "MISSION" and abs(rejoined.route_progress - sitl.team.s) < 5.0
