@@ -46,24 +46,6 @@ _CHECK_EVERY_NS = 100_000_000  # stale and conflict checks, receive time
 _HOOKS = ("on_frame", "on_state", "on_window", "on_robot")
 
 
-class Listeners(list):
-    """A list that notes when it changes, so Ingest binds the listeners' hooks once, not per chunk."""
-
-    changed = True
-
-    def _touch(name):
-        def method(self, *args):
-            self.changed = True
-            return getattr(list, name)(self, *args)
-        method.__name__ = name
-        return method
-
-    for _name in ("append", "extend", "insert", "remove", "pop", "clear", "__setitem__", "__delitem__",
-                  "__iadd__"):
-        locals()[_name] = _touch(_name)
-    del _name, _touch
-
-
 @dataclass(frozen=True)
 class IngestConfig:
     window_s: float = 10.0
@@ -73,7 +55,8 @@ class IngestConfig:
     slots: dict[int, tuple[float, float, float]] | None = None  # sysid -> formation slot (NED, m)
     signing_key: bytes | None = None  # check MAVLink2 signatures of received frames
     align_wait_s: float = 2.0  # vehicle time to wait for SYSTEM_TIME before aligning on receipt
-    duplicate_window_s: float = 10.0
+    duplicate_evidence: int = 3  # reboots or sequence disorders ...
+    duplicate_window_s: float = 10.0  # ... within this much receive time: two vehicles, one id
     max_gap_s: float = 2.0
     max_lag_s: float = 30.0
     min_samples: int = 2
@@ -147,7 +130,7 @@ class Ingest:
 
     def __init__(self, config: IngestConfig = IngestConfig()):
         self.config = config
-        self.listeners = Listeners()
+        self.listeners: list = []
         self.robots: dict[int, RobotState] = {}
         self.others: dict[tuple[int, int], ComponentInfo] = {}
         self._stats = IngestStats()
@@ -156,14 +139,14 @@ class Ingest:
         self.windower = Windower(
             WindowConfig(window_s=config.window_s, hop_s=config.hop_s, min_samples=config.min_samples,
                          max_gap_s=config.max_gap_s, max_lag_s=config.max_lag_s), self._slot_of)
-        self._clock_config = ClockConfig(align_wait_s=config.align_wait_s,
-                                         duplicate_window_s=config.duplicate_window_s)
+        self._clock_config = ClockConfig(align_wait_s=config.align_wait_s)
         self._clocks: dict[int, VehicleClock] = {}
         self._evidence: dict[int, deque] = {}  # sysid -> recv_ns of recent duplicate-id evidence
         self._live: set[int] = set()  # robots that hold the team's windows: not stale, no conflict
         self._parsers: dict[str, FrameParser] = {}
         self._streams = self.health.streams
         self._hooks: dict[str, list] = {h: [] for h in _HOOKS}
+        self._bound: list = []  # the listeners whose hooks are in _hooks
         self._now_ns = 0
         self._next_check_ns = 0
         self._due = False
@@ -177,7 +160,7 @@ class Ingest:
             self._stats.tx_chunks += 1
             return
         self._stats.chunks += 1
-        if self.listeners.changed:
+        if self.listeners != self._bound:  # list equality checks identity first: cheap
             self._bind_listeners()
         if chunk.recv_ns > self._now_ns:
             self._now_ns = chunk.recv_ns
@@ -261,15 +244,12 @@ class Ingest:
             robot.vehicle_time_s = clock.vehicle_s
         if mid == _HEARTBEAT and robot.mav_type is not None and \
                 (msg.type, msg.autopilot) != (robot.mav_type, robot.mav_autopilot):
-            self._note_evidence(sysid, now, "heartbeat changed vehicle type or autopilot")
+            self._note_evidence(sysid, now, "heartbeat changed vehicle type or autopilot", conclusive=True)
         update = UPDATES.get(mid)
-        if update is not None:
-            refused = update(robot, msg, self.team)
-            if refused:
-                self._stats.invalid_fields += refused
-                self._warn(f"invalid:{sysid}", f"uav{sysid}: {f.name} with invalid fields, not applied")
-        else:
-            refused = 0
+        refused = update(robot, msg, self.team) if update is not None else 0
+        if refused:
+            self._stats.invalid_fields += refused
+            self._warn(f"invalid:{sysid}", f"uav{sysid}: {f.name} with invalid fields, not applied")
         if mid == _SYSTEM_TIME:
             self._clock_event(sysid, clock.system_time(msg.time_unix_usec, msg.time_boot_ms), now)
             released = clock.release()
@@ -354,8 +334,7 @@ class Ingest:
             self._stats.clock_resets += 1
             robot.boots += 1
             self._warn(f"reboot:{sysid}", f"uav{sysid}: vehicle clock went back: reboot #{robot.boots}")
-            if self._clocks[sysid].suspect_duplicate:
-                self._note_evidence(sysid, now, "repeated clock resets")
+            self._note_evidence(sysid, now, "repeated clock resets")
         elif event == Event.JUMP:
             self._stats.clock_jumps += 1
             self._warn(f"jump:{sysid}", f"uav{sysid}: vehicle clock jumped")
@@ -366,16 +345,16 @@ class Ingest:
             log.info("uav%d: clock realigned on SYSTEM_TIME; its windows restart", sysid)
             self.windower.reset(sysid)
 
-    def _note_evidence(self, sysid: int, now: int, why: str) -> None:
-        """Something suggests two vehicles share this system id."""
+    def _note_evidence(self, sysid: int, now: int, why: str, conclusive: bool = False) -> None:
+        """Something suggests two vehicles share this system id: `duplicate_evidence` such signs
+        within `duplicate_window_s`, or one conclusive sign, make it a conflict."""
         ev = self._evidence[sysid]
         ev.append(now)
         horizon = now - int(self.config.duplicate_window_s * 1e9)
         while ev and ev[0] < horizon:
             ev.popleft()
         robot = self.robots[sysid]
-        if not robot.conflict and (len(ev) >= self._clock_config.duplicate_resets or
-                                   why.startswith("heartbeat")):
+        if not robot.conflict and (conclusive or len(ev) >= self.config.duplicate_evidence):
             robot.conflict = True
             self._stats.conflicts += 1
             self._live.discard(sysid)
@@ -421,7 +400,7 @@ class Ingest:
     def _bind_listeners(self) -> None:
         self._hooks = {h: [getattr(x, h) for x in self.listeners if callable(getattr(x, h, None))]
                        for h in _HOOKS}
-        self.listeners.changed = False
+        self._bound = list(self.listeners)
 
     def _add_parser(self, link: str) -> FrameParser:
         parser = self._parsers[link] = FrameParser(datagram=link.startswith("udp"),

@@ -21,8 +21,6 @@ common time base:
   Smaller backward steps are message reordering (ATTITUDE and GLOBAL_POSITION_INT are sampled at
   different moments) and leave the clock alone. A forward step of more than `jump_ms` between
   consecutive messages is counted as a clock jump; the samples keep their times (a gap).
-- Several reboots within `duplicate_window_s` of receive time mean two vehicles share one system id
-  (their clocks interleave): `suspect_duplicate` turns on until the resets stop.
 """
 from __future__ import annotations
 
@@ -39,8 +37,6 @@ class ClockConfig:
     reset_ms: int = 2000  # a backwards step larger than this is a reboot
     jump_ms: int = 60_000  # a forward step larger than this is counted as a clock jump
     jump_s: float = 1.0  # SYSTEM_TIME disagreeing with the locked offset by more is a jump
-    duplicate_resets: int = 3  # this many reboots ...
-    duplicate_window_s: float = 10.0  # ... within this much receive time: two vehicles, one sysid
     pending_max: int = 512  # samples held while waiting for alignment
 
 
@@ -71,7 +67,6 @@ class VehicleClock:
         self._first_recv_ns = 0
         self._epoch_base_s = 0.0  # vehicle_s at the start of this epoch
         self._pending: deque = deque(maxlen=config.pending_max)
-        self._resets: deque = deque()  # recv_ns of recent reboots
         self.dropped_pending = 0  # samples lost: pending overflow, or a reboot before alignment
 
     # ---- observations
@@ -79,8 +74,6 @@ class VehicleClock:
     def observe(self, t_ms: int, recv_ns: int) -> str | None:
         """A time_boot_ms from the vehicle. Returns an Event name when something happened."""
         event = None
-        if self._resets:
-            self._forget_resets_before(recv_ns)
         if self._last_ms is None:
             self._start_epoch(t_ms, recv_ns)
             return None
@@ -122,15 +115,6 @@ class VehicleClock:
     @property
     def aligned(self) -> bool:
         return self.offset_us is not None
-
-    @property
-    def suspect_duplicate(self) -> bool:
-        return len(self._resets) >= self.config.duplicate_resets
-
-    def _forget_resets_before(self, recv_ns: int) -> None:
-        horizon = recv_ns - int(self.config.duplicate_window_s * 1e9)
-        while self._resets and self._resets[0] < horizon:
-            self._resets.popleft()
 
     # ---- stamping samples
 
@@ -196,7 +180,6 @@ class VehicleClock:
         self.dropped_pending += len(self._pending)  # at most align_wait_s of a boot that never aligned
         self._pending.clear()
         self.epoch += 1
-        self._resets.append(recv_ns)
         self._start_epoch(t_ms, recv_ns)
 
     def _align_on_receipt(self) -> None:

@@ -218,7 +218,7 @@ def test_sequence_gaps_are_loss():
 def test_two_vehicles_claiming_one_sysid_are_a_conflict_then_resolved():
     a = SimVehicle(3, boot_unix_s=START_UNIX_S - 600)  # booted 10 min ago
     b = SimVehicle(3, boot_unix_s=START_UNIX_S - 20)  # and another one, 20 s ago
-    ing, got = Ingest(IngestConfig(duplicate_window_s=10.0)), Collect()
+    ing, got = Ingest(IngestConfig(duplicate_evidence=3, duplicate_window_s=10.0)), Collect()
     ing.listeners.append(got)
     for k in range(40):
         t = k * 0.1

@@ -96,20 +96,6 @@ def test_forward_jump_is_counted():
     assert c.observe(1000 + 3_600_000, NS) == Event.JUMP and c.jumps == 1
 
 
-def test_interleaved_clocks_of_two_vehicles_raise_suspicion_then_it_fades():
-    c = VehicleClock(ClockConfig(duplicate_resets=3, duplicate_window_s=10.0))
-    now = 0
-    for i in range(4):  # vehicle A at ~500 s, vehicle B at ~20 s, alternating
-        now += NS // 10
-        c.observe(500_000 + i * 100, now)
-        now += NS // 10
-        c.observe(20_000 + i * 100, now)
-    assert c.suspect_duplicate
-    c.observe(20_500, now + 11 * NS)
-    c.observe(20_600, now + 11 * NS)
-    assert not c.suspect_duplicate
-
-
 def test_waiting_samples_are_bounded():
     c = VehicleClock(ClockConfig(pending_max=10, align_wait_s=1000))
     for ms in range(100):
