@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 from conftest import free_udp_port
+from pymavlink import mavutil
 
 from bridge.bench_ingest import START_UNIX_S, SimVehicle, team_stream
 from bridge.frames import RawChunk
@@ -132,6 +133,12 @@ def test_real_logs_replay_and_report_their_damage(tlog_dir):
     assert (r.vehicle_type, r.autopilot, r.clock_source) == ("FIXED_WING", "ARDUPILOTMEGA", "system_time")
     assert plane.stats.frames == 23_894 and plane.stats.bad_frames == 0
     assert 150 < len(got.windows) < 210 and r.vehicle_time_s == pytest.approx(208, abs=2)
+    ref, last, lost = mavutil.mavlink_connection(str(tlog_dir / "arduplane_sitl_vtol.tlog")), None, 0
+    while (msg := ref.recv_match()) is not None:  # sequence gaps counted by pymavlink's reader
+        if last is not None and (msg.get_seq() - last - 1) & 255 < 128:
+            lost += (msg.get_seq() - last - 1) & 255
+        last = msg.get_seq()
+    assert r.link.lost == lost > 0
 
     sub = Ingest()
     for c in read_chunks(tlog_dir / "ardusub_corrupt_packets.tlog"):
