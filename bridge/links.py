@@ -334,19 +334,26 @@ class FileLink(Link):
             from bridge.tlog import read_chunks
         else:
             from bridge.mcap_log import read_chunks
-        self._chunks: Iterator[RawChunk] | None = iter(read_chunks(path))
+        chunks = iter(read_chunks(path))
+        try:  # a file that is not what its name says fails here, not later in a read
+            self._first = [next(chunks)]
+        except StopIteration:
+            self._first = []
+        except (ValueError, OSError) as e:
+            raise LinkError(f"cannot open {name}: {str(e).splitlines()[0]}") from None
+        self._chunks: Iterator[RawChunk] | None = chunks
 
     @property
     def exhausted(self) -> bool:
         return self._chunks is None
 
     def read(self, timeout: float = 0.0) -> list[RawChunk]:
-        out: list[RawChunk] = []
+        out, self._first = self._first, []
         if self._chunks is None:
             time.sleep(timeout)
             return out
         try:
-            for _ in range(_FILE_BATCH):
+            while len(out) < _FILE_BATCH:
                 out.append(next(self._chunks))
         except StopIteration:
             self._chunks = None

@@ -255,3 +255,18 @@ def test_reboot_clock_jump_nan_and_tx_are_counted_not_fatal():
     s = ing.stats
     assert (s.clock_resets, s.clock_jumps, s.invalid_fields, s.tx_chunks) == (1, 1, 1, 1)
     assert ing.robots[1].boots == 1 and ing.robots[1].messages == 5
+
+
+def test_a_hundred_robots_on_ten_shared_ports():
+    ing, got = Ingest(), Collect()
+    ing.listeners.append(got)
+    for c in team_stream(100, 12.0, links=10, stagger_ms=7):
+        ing.feed(c)
+    ing.finish()
+    assert sorted(ing.robots) == list(range(1, 101)) and ing.stats.bad_frames == 0
+    last = [w for w in got.windows if w.t_end == got.windows[-1].t_end]
+    assert len(last) == 100 and all(w.team_sysids == tuple(range(1, 101)) for w in last)
+    w = last[0]
+    assert w.team_pos_ned.shape == (len(w.t), 100, 3) and np.isfinite(w.team_pos_ned).all()
+    with pytest.raises(ValueError):
+        w.team_pos_ned[0, 0, 0] = 1.0  # windows are read-only: listeners share them

@@ -132,6 +132,14 @@ def test_serial_link_on_a_pty():
         os.close(slave)
 
 
+@pytest.mark.parametrize("suffix", [".tlog", ".mcap"])
+def test_a_file_that_is_not_what_its_name_says(tmp_path, suffix):
+    bad = tmp_path / f"noise{suffix}"
+    bad.write_bytes(bytes(range(256)) * 10)
+    with pytest.raises(LinkError, match="not a"):
+        open_link(str(bad))
+
+
 def test_recording_as_a_source(tlog_dir):
     link = open_link(str(tlog_dir / "arduplane_sitl_vtol.tlog"))
     assert isinstance(link, FileLink) and link.fileno() is None and not link.send(b"x")
