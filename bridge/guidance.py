@@ -164,13 +164,21 @@ class _Pending:
 
 class Guidance:
     """Sends guidance to robots and matches their ACKs. Add it to `Ingest.listeners` (it reads
-    COMMAND_ACK in `on_frame`); `robots` is `Ingest.robots` (for each robot's link and autopilot)."""
+    COMMAND_ACK in `on_frame`); `robots` is `Ingest.robots` (for each robot's link and autopilot).
 
-    def __init__(self, sender: Sender, robots: dict, timeout_s: float = 0.5, retries: int = 3):
+    When a robot appears (`on_robot` "new") it does what a ground station does: asks for the robot's
+    formation slot parameters, and asks ArduPilot, which streams only what a GCS requests, for its
+    telemetry at `ardupilot_stream_hz` (0: do not ask). It sends no heartbeat of its own: PX4 would
+    take the bridge for a GCS and fail safe when the bridge stops."""
+
+    def __init__(self, sender: Sender, robots: dict, timeout_s: float = 0.5, retries: int = 3,
+                 ask_slots: bool = True, ardupilot_stream_hz: int = 10):
         self.sender = sender
         self.robots = robots
         self.timeout_s = timeout_s
         self.retries = retries
+        self.ask_slots = ask_slots
+        self.ardupilot_stream_hz = ardupilot_stream_hz
         self._pending: dict[tuple[int, int], _Pending] = {}
         self._lock = threading.Lock()
         self.results: list[CommandResult] = []  # most recent last, bounded
@@ -241,6 +249,16 @@ class Guidance:
         name = mav.enums["MAV_RESULT"][ack.result].name if ack.result in mav.enums["MAV_RESULT"] \
             else str(ack.result)
         self._finish(p, "accepted" if ack.result == mav.MAV_RESULT_ACCEPTED else "rejected", name, now)
+
+    def on_robot(self, sysid: int, event: str) -> None:
+        robot = self.robots.get(sysid)
+        if event != "new" or robot is None or not robot.link.last_link:
+            return
+        if self.ask_slots:
+            self.request_params(sysid)
+        if self.ardupilot_stream_hz and robot.mav_autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            self.sender.send(robot.link.last_link, mav.MAVLink_request_data_stream_message(
+                sysid, 1, mav.MAV_DATA_STREAM_ALL, self.ardupilot_stream_hz, 1), sysid)
 
     def request_params(self, sysid: int, names: tuple[str, ...] = SLOT_PARAMS) -> int:
         """Ask a robot for parameters (the formation slot, by default); the PARAM_VALUE replies

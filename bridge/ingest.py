@@ -217,9 +217,10 @@ class Ingest:
         lost = stream.frame(f.seq)
         msg = f.msg
         robot = self.robots.get(sysid) if f.compid == 1 else None
+        new = False
         if robot is None:
             if f.compid == 1 and f.msgid == _HEARTBEAT and is_vehicle(msg.type, msg.autopilot):
-                robot = self._add_robot(sysid, chunk.link)
+                robot, new = self._add_robot(sysid, chunk.link), True
             else:
                 self._other(sysid, f)
                 if msg is not None:
@@ -250,6 +251,8 @@ class Ingest:
         if refused:
             self._stats.invalid_fields += refused
             self._warn(f"invalid:{sysid}", f"uav{sysid}: {f.name} with invalid fields, not applied")
+        if new:
+            self._robot_event(sysid, "new")  # its heartbeat applied: type and autopilot are known
         if mid == _SYSTEM_TIME:
             self._clock_event(sysid, clock.system_time(msg.time_unix_usec, msg.time_boot_ms), now)
             released = clock.release()
@@ -297,7 +300,6 @@ class Ingest:
         self._evidence[sysid] = deque()
         self._live.add(sysid)
         log.info("uav%d: new robot on %s", sysid, link)
-        self._robot_event(sysid, "new")
         return robot
 
     def _other(self, sysid: int, f: Frame) -> None:

@@ -95,12 +95,29 @@ def test_command_from_another_thread_while_a_reader_thread_feeds_ingest(flying):
     assert result.accepted
 
 
-def test_formation_slot_params_reach_the_state(flying):
+def test_formation_slots_are_asked_for_when_a_robot_appears(flying):
     bridge, sim = flying
+    for sysid in (1, 2):  # the guidance listener asked at "new"; the PARAM_VALUE replies set the state
+        assert bridge.ingest.robots[sysid].slot_ned == pytest.approx(sim.vehicle(sysid).slot_ned, abs=1e-3)
     assert bridge.guidance.request_params(2) == 3
-    assert bridge.pump_until(lambda: bridge.ingest.robots[2].slot_ned is not None)
-    bridge.pump(0.3)  # all three replies
-    assert bridge.ingest.robots[2].slot_ned == pytest.approx(sim.vehicle(2).slot_ned, abs=1e-3)
+
+
+def test_ardupilot_robot_is_asked_for_its_streams():
+    port = free_udp_port()
+    bridge = Bridge(port)
+    with bridge.links, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle:
+        vehicle.bind(("127.0.0.1", 0))
+        vehicle.settimeout(2.0)
+        copter = SimVehicle(5, mav_type=mav.MAV_TYPE_QUADROTOR, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        vehicle.sendto(copter.heartbeat(custom_mode=5), ("127.0.0.1", port))
+        assert bridge.pump_until(lambda: 5 in bridge.ingest.robots)
+        reader, got = mav.MAVLink(None), []
+        while len(got) < 4:
+            got += reader.parse_buffer(vehicle.recv(1000)) or []
+        names = sorted(m.get_type() for m in got)
+        assert names == ["PARAM_REQUEST_READ"] * 3 + ["REQUEST_DATA_STREAM"]
+        stream = next(m for m in got if m.get_type() == "REQUEST_DATA_STREAM")
+        assert (stream.target_system, stream.req_message_rate, stream.start_stop) == (5, 10, 1)
 
 
 def test_silent_vehicle_times_out_after_the_retries():
@@ -122,6 +139,7 @@ def test_silent_vehicle_times_out_after_the_retries():
                 got += reader.parse_buffer(vehicle.recv(1000)) or []
         except socket.timeout:
             pass
+        got = [m for m in got if m.get_type() == "COMMAND_LONG"]  # not the slot requests at "new"
         assert [m.confirmation for m in got] == [0, 1, 2, 3]
         assert all(m.target_system == 7 and m.command == 176 and m.get_srcSystem() == 250 for m in got)
 
