@@ -443,6 +443,17 @@ class RecoverReport:
     dropped_bytes: int  # bytes of the source after the last record copied
 
 
+class _Clamped:
+    """A file whose read(n) never asks for more than is left, so a damaged length field inside a
+    record cannot make the mcap library allocate more than the file holds."""
+
+    def __init__(self, f: BinaryIO, size: int):
+        self._f, self._size = f, size
+
+    def read(self, n: int = -1) -> bytes:
+        return self._f.read(n if n < 0 else min(n, max(0, self._size - self._f.tell())))
+
+
 def recover(src: str | Path, dst: str | Path) -> RecoverReport:
     """Copy every complete record of `src` (e.g. cut short by SIGKILL) into a finished MCAP `dst`.
 
@@ -461,7 +472,9 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
         writer = Writer(out, compression=CompressionType.ZSTD)
         writer.start(library="uav-trust-monitor recover")
         try:
-            for rec in StreamReader(f, validate_crcs=True).records:
+            # no record can be longer than the file: a damaged length must not make it read gigabytes
+            records = StreamReader(_Clamped(f, size), validate_crcs=True, record_size_limit=size).records
+            for rec in records:
                 if isinstance(rec, Schema) and rec.id not in schemas:
                     schemas[rec.id] = writer.register_schema(rec.name, rec.encoding, rec.data)
                 elif isinstance(rec, Channel) and rec.id not in channels:
@@ -479,7 +492,7 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
                     complete = True
                     break
                 last_good = f.tell()
-        except (McapError, ValueError, struct.error, zstandard.ZstdError) as err:
+        except (McapError, ValueError, OverflowError, struct.error, zstandard.ZstdError, RuntimeError) as err:
             error = str(err) or type(err).__name__
         writer.finish()
     return RecoverReport(messages, complete, error, 0 if complete else size - last_good)

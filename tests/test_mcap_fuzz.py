@@ -23,7 +23,7 @@ def original(tmp_path_factory) -> tuple[bytes, list[RawChunk], int]:
     with Recorder(path) as rec:
         for i, chunk in enumerate(chunks):
             rec.write_raw(chunk)
-            rec.write("/uav1/trust", {"i": i})
+            rec.write("/uav1/trust", {"i": i}, chunk.recv_ns)
             if i % 50 == 49:
                 rec.flush()
                 ends.append(path.stat().st_size)
@@ -52,7 +52,7 @@ def mutate(data: bytes, ops) -> tuple[bytes, int]:
     return data, first
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture], derandomize=True)
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture], derandomize=True)
 @given(ops=st.lists(mutation, min_size=1, max_size=3))
 def test_mutated_files_never_crash_and_keep_the_intact_chunks(original, tmp_path, ops):
     data, chunks, first_chunk_end = original
