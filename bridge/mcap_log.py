@@ -19,7 +19,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -71,11 +71,21 @@ def default_log_path(directory: str | Path = "logs", prefix: str = "run") -> Pat
 
 
 def json_bytes(obj: Any) -> bytes:
-    """Compact JSON; NaN and infinities (not JSON) become null."""
+    """Compact JSON of dicts, lists, numbers, numpy values and dataclasses; NaN and infinities (not
+    JSON) become null."""
     try:
-        return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_plain).encode()
     except ValueError:
-        return json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False).encode()
+        return json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False, default=_plain).encode()
+
+
+def _plain(obj: Any) -> Any:
+    """json.dumps fallback: numpy arrays and scalars via tolist(), dataclasses as dicts."""
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return asdict(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
 def _finite(obj: Any) -> Any:
@@ -85,6 +95,8 @@ def _finite(obj: Any) -> Any:
         return {k: _finite(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_finite(v) for v in obj]
+    if hasattr(obj, "tolist") or (is_dataclass(obj) and not isinstance(obj, type)):
+        return _finite(_plain(obj))
     return obj
 
 
@@ -181,7 +193,7 @@ class Recorder:
         t = self.clock() if log_time_ns is None else log_time_ns
         data = json_bytes(obj)
         with self._lock:
-            cid = self._topics.get(topic) or self._json_channel(topic, schema_from_sample(obj), None)
+            cid = self._topics.get(topic) or self._json_channel(topic, schema_from_sample(json.loads(data)), None)
             self._add(cid, t, data)
 
     def on_state(self, sysid: int, state: Any) -> None:

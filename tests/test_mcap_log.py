@@ -243,3 +243,27 @@ def test_a_damaged_chunk_stops_reading_and_keeps_what_came_before(recording, tmp
     got = list(reader)
     assert reader.cut_short is not None
     assert 0 < len(got) < len(chunks) and got == chunks[: len(got)] and len(got) % 100 == 0
+
+
+def test_json_topics_take_numpy_values_and_dataclasses(tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    @dataclasses.dataclass
+    class Escalation:
+        sysid: int
+        trust: float
+
+    path = tmp_path / "np.mcap"
+    with Recorder(path) as rec:
+        rec.write("/uav1/trust", {"trust": np.float32(0.5), "features": np.array([1.0, np.nan]), "n": np.int64(3)}, T0)
+        rec.write("/trust/escalations", Escalation(2, float("nan")), T0)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        docs = {c.topic: json.loads(m.data) for _, c, m in reader.iter_messages()}
+        schemas = {c.topic: json.loads(reader.get_summary().schemas[c.schema_id].data)
+                   for c in reader.get_summary().channels.values()}
+    assert docs["/uav1/trust"] == {"trust": 0.5, "features": [1.0, None], "n": 3}
+    assert docs["/trust/escalations"] == {"sysid": 2, "trust": None}
+    assert schemas["/uav1/trust"]["properties"]["features"]["type"] == "array"
