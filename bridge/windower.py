@@ -40,7 +40,7 @@ class WindowConfig:
     min_samples: int = 2
     max_gap_s: float = 2.0  # interpolate team positions across gaps up to this long
     max_lag_s: float = 30.0  # further behind the leader than this: out of sync
-    max_samples: int = 20_000  # per robot (10 s at 2 kHz)
+    max_samples: int = 8192  # per robot: 80 s at 100 Hz
 
 
 class Track:
@@ -160,7 +160,7 @@ class Windower:
             for s in group:
                 self._next(self.tracks[s], k)
         if out:
-            self._trim()
+            self._trim(live)
         return out
 
     # ---- internals
@@ -262,13 +262,15 @@ class Windower:
             gap = ((tj[idx] - tj[idx - 1]) > g) & (u != tj[idx - 1])  # a sample itself is known
             out[gap] = np.nan
 
-    def _trim(self) -> None:
-        """Drop samples no robot's next window can use."""
+    def _trim(self, live: Collection[int]) -> None:
+        """Drop samples no next window can use: a robot keeps what its own next window needs and
+        what the live robots' next windows need of it (a stale robot holds back only its own ring)."""
         c = self.config
-        starts = [tr.k * c.hop_s - c.window_s for tr in self.tracks.values() if tr.k is not None]
-        if not starts:
-            return
-        horizon = min(starts) - c.max_gap_s
-        for tr in self.tracks.values():
-            tr.drop_before(horizon)
+        starts = {s: tr.k * c.hop_s - c.window_s - c.max_gap_s for s, tr in self.tracks.items()
+                  if tr.k is not None}
+        team = min((t for s, t in starts.items() if s in live), default=None)
+        for s, tr in self.tracks.items():
+            needed = [x for x in (team, starts.get(s)) if x is not None]
+            if needed:
+                tr.drop_before(min(needed))
 

@@ -142,6 +142,13 @@ def test_samples_not_newer_are_dropped_and_memory_stays_bounded():
     assert len(w2.tracks[1].buf) == 1000 and w2.overflow > 3000
 
 
+def test_a_robot_gone_stale_for_good_does_not_make_the_others_rings_grow():
+    w = Windower(WindowConfig())
+    fly(w, [1, 2], T0, T0 + 15.0)
+    fly(w, [1], T0 + 15.0, T0 + 300.0, live={1})  # robot 2 stale from 15 s on
+    assert len(w.tracks[1]) <= 130 and w.overflow == 0
+
+
 def test_slots_come_from_the_provider_with_nan_for_unknown_robots():
     slots = {1: (10.0, 0.0, 0.0), 2: (-10.0, 0.0, 0.0)}
     w = Windower(WindowConfig(), slot_of=slots.get)
