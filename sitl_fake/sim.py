@@ -96,6 +96,7 @@ class FakeSitl:
             self.units.append(_Unit(vehicle, streams, Framer(sysid, 1, cfg.mavlink1, Signer(key) if key else None),
                                     Inbox(sysid, key), dispatcher, [], random.Random(f"{cfg.seed}:link:{sysid}")))
         self._mission_started = sc.start != "mission"
+        self._targets_logged = len(self.team.targets)  # the first ones are in the start record
 
     def _open(self) -> None:
         cfg = self.config
@@ -237,6 +238,8 @@ class FakeSitl:
                 for unit in self.units:
                     unit.vehicle.start_mission()
             self.team.step(dt, [u.vehicle for u in self.units])
+            if len(self.team.targets) > self._targets_logged:  # patrol planned a new leg
+                self._log_new_targets(t)
             for unit in self.units:
                 v = unit.vehicle
                 for what, spec in v.step(dt, t):
@@ -246,6 +249,13 @@ class FakeSitl:
                     log.info("t=%.1f s: sysid %d fault %s %s", t, v.sysid, spec.kind, what)
                 self._emit(unit, t)
             self.t = t
+
+    def _log_new_targets(self, t: float) -> None:
+        for target in self.team.targets[self._targets_logged:]:
+            self.truth.write({"event": "target", "t": round(t, 3), "time_unix_usec": self.telemetry.unix_usec(t),
+                              "target_ned": self.streets.position(target), "route_ned": self.team.route.points})
+            log.info("t=%.1f s: next target at %s m (north, east)", t, self.streets.position(target))
+        self._targets_logged = len(self.team.targets)
 
     def _emit(self, unit: _Unit, t: float) -> None:
         v, framer = unit.vehicle, unit.framer

@@ -173,3 +173,19 @@ def test_random_parameters_faults_and_commands_never_break_the_model():
             v = unit.vehicle.view(sitl.t)
             assert all(math.isfinite(x) for x in (*v.pos_ned, *v.vel_ned, v.yaw, v.roll, v.pitch, v.voltage))
             assert v.pos_ned[2] <= 1e-9  # never below the ground
+
+
+def test_a_patrolling_team_keeps_finding_targets_and_records_them(tmp_path):
+    from sitl_fake.truth import read_truth
+
+    scenario = Scenario(then="patrol", n_targets=1, dwell_s=2.0, city=CityLayout(blocks_n=2, blocks_e=2),
+                        team_params={"TM_CRUISE_SPD": 12.0})
+    sitl = FakeSitl(SitlConfig(vehicles=2, scenario=scenario, truth=tmp_path / "truth.jsonl"))
+    sitl.truth.open()
+    for _ in range(int(300 / 0.05)):
+        sitl._step(0.05)
+    sitl.truth.close()
+    legs = [r for r in read_truth(tmp_path / "truth.jsonl") if r["event"] == "target"]
+    assert len(legs) >= 3 and len(sitl.team.targets) == len(legs) + 1
+    assert all(sitl.vehicle(s).mode.name == "MISSION" and not sitl.vehicle(s).landed for s in (1, 2))
+    assert sitl.team.s > 800.0
