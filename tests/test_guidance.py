@@ -4,6 +4,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from contextlib import contextmanager
 
 import pytest
 from conftest import free_udp_port
@@ -102,46 +103,50 @@ def test_formation_slots_are_asked_for_when_a_robot_appears(flying):
     assert bridge.guidance.request_params(2) == 3
 
 
-def test_ardupilot_robot_is_asked_for_its_streams():
+@contextmanager
+def mute_vehicle(sim: SimVehicle, heartbeat: bytes):
+    """A bare socket that says one heartbeat to a fresh bridge and then only listens."""
     port = free_udp_port()
     bridge = Bridge(port)
     with bridge.links, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle:
         vehicle.bind(("127.0.0.1", 0))
-        vehicle.settimeout(2.0)
-        copter = SimVehicle(5, mav_type=mav.MAV_TYPE_QUADROTOR, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA)
-        vehicle.sendto(copter.heartbeat(custom_mode=5), ("127.0.0.1", port))
-        assert bridge.pump_until(lambda: 5 in bridge.ingest.robots)
-        reader, got = mav.MAVLink(None), []
-        while len(got) < 4:
+        vehicle.sendto(heartbeat, ("127.0.0.1", port))
+        assert bridge.pump_until(lambda: sim.sysid in bridge.ingest.robots)
+        yield bridge, vehicle
+
+
+def received(vehicle: socket.socket, wait_s: float) -> list:
+    """Everything the vehicle got, read by pymavlink, until `wait_s` of quiet."""
+    vehicle.settimeout(wait_s)
+    reader, got = mav.MAVLink(None), []
+    try:
+        while True:
             got += reader.parse_buffer(vehicle.recv(1000)) or []
-        names = sorted(m.get_type() for m in got)
-        assert names == ["PARAM_REQUEST_READ"] * 3 + ["REQUEST_DATA_STREAM"]
-        stream = next(m for m in got if m.get_type() == "REQUEST_DATA_STREAM")
-        assert (stream.target_system, stream.req_message_rate, stream.start_stop) == (5, 10, 1)
+    except socket.timeout:
+        return got
+
+
+def test_ardupilot_robot_is_asked_for_its_streams():
+    copter = SimVehicle(5, mav_type=mav.MAV_TYPE_QUADROTOR, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    with mute_vehicle(copter, copter.heartbeat(custom_mode=5)) as (bridge, vehicle):
+        got = received(vehicle, 0.5)
+    assert sorted(m.get_type() for m in got) == ["PARAM_REQUEST_READ"] * 3 + ["REQUEST_DATA_STREAM"]
+    stream = next(m for m in got if m.get_type() == "REQUEST_DATA_STREAM")
+    assert (stream.target_system, stream.req_message_rate, stream.start_stop) == (5, 10, 1)
 
 
 def test_silent_vehicle_times_out_after_the_retries():
-    port = free_udp_port()
-    bridge = Bridge(port)
-    with bridge.links, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle:
-        vehicle.bind(("127.0.0.1", 0))
-        vehicle.settimeout(0.1)
-        vehicle.sendto(SimVehicle(7).heartbeat(), ("127.0.0.1", port))  # known, then mute
-        assert bridge.pump_until(lambda: 7 in bridge.ingest.robots)
+    px4 = SimVehicle(7)
+    with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
         t0 = time.monotonic()
         result = bridge.guidance.command(7, "hold", pump=bridge.pump)
         took = time.monotonic() - t0
-        assert result.outcome == "timed_out" and result.attempts == 4
-        assert took >= 4 * 0.5 * 0.9
-        got, reader = [], mav.MAVLink(None)  # pymavlink reads what the vehicle received
-        try:
-            while True:
-                got += reader.parse_buffer(vehicle.recv(1000)) or []
-        except socket.timeout:
-            pass
-        got = [m for m in got if m.get_type() == "COMMAND_LONG"]  # not the slot requests at "new"
-        assert [m.confirmation for m in got] == [0, 1, 2, 3]
-        assert all(m.target_system == 7 and m.command == 176 and m.get_srcSystem() == 250 for m in got)
+        got = received(vehicle, 0.1)
+    assert result.outcome == "timed_out" and result.attempts == 4
+    assert took >= 4 * 0.5 * 0.9
+    got = [m for m in got if m.get_type() == "COMMAND_LONG"]  # not the slot requests at "new"
+    assert [m.confirmation for m in got] == [0, 1, 2, 3]
+    assert all(m.target_system == 7 and m.command == 176 and m.get_srcSystem() == 250 for m in got)
 
 
 def test_unknown_robot_is_unsent():
