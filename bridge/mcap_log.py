@@ -265,8 +265,8 @@ class Recorder:
             return self._topics[topic]
         sid = self._writer.register_schema(schema_name or topic.strip("/").replace("/", "."), "jsonschema",
                                            json.dumps(schema).encode())
-        cid = self._topics[topic] = self._channel(topic, "json", sid)
-        return cid
+        self._topics[topic] = self._channel(topic, "json", sid)
+        return self._topics[topic]
 
     def _channel(self, topic: str, encoding: str, schema_id: int, metadata: dict[str, str] | None = None) -> int:
         cid = self._writer.register_channel(topic, encoding, schema_id, metadata or {})
@@ -313,7 +313,7 @@ class RawChannel:
     tx: bool
 
 
-def raw_channel(channel_id: int, topic: str, encoding: str, metadata: dict[str, str]) -> RawChannel | None:
+def raw_channel(topic: str, encoding: str, metadata: dict[str, str]) -> RawChannel | None:
     """The link a channel records, if it carries raw MAVLink (ours, or another recorder's)."""
     if encoding not in ("mavlink", "mavlink2") and topic not in (RX_TOPIC, TX_TOPIC):
         return None
@@ -408,7 +408,7 @@ class McapRawReader:
                     yield RawChunk(ch.link, log_time, records[pos + 22 : pos + length], ch.tx)
             elif op == Opcode.CHANNEL:
                 cid, topic, encoding, metadata = _parse_channel(records, pos)
-                channels[cid] = raw_channel(cid, topic, encoding, metadata)
+                channels[cid] = raw_channel(topic, encoding, metadata)
             pos += length
 
 

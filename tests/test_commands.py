@@ -216,7 +216,7 @@ def test_record_finishes_the_file_on_sigint_and_sigterm(tmp_path, sig):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    assert "stopped by interrupt" in err and "Traceback" not in err
+    assert f"stopped by {sig.name}" in err and "Traceback" not in err
     reader = McapRawReader(out)
     chunks = list(reader)
     assert reader.cut_short is None and len(chunks) >= 50

@@ -83,7 +83,7 @@ def test_replay_of_a_live_recording_gives_the_live_states_and_windows(tmp_path):
             second = record_links(links, live, rec, duration_s=60, stop=seen.reached[12])
     finally:
         links.close()
-    assert first.stopped_by == second.stopped_by == "end", "the fake SITL produced too few windows in 60 s"
+    assert first.stopped_by == second.stopped_by == "stop", "the fake SITL produced too few windows in 60 s"
     assert live.robots[2].mode == "LOITER"  # PX4 hold; the command took effect, and the telemetry shows it
 
     again = Ingest(config)

@@ -51,19 +51,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
 class RecordSummary:
     chunks: int = 0
     seconds: float = 0.0
-    stopped_by: str = "end"  # "end" | "duration" | "interrupt"
+    stopped_by: str = "end"  # "end" (recordings read) | "stop" (the event) | "duration" | "interrupt"
 
 
 def record_links(links: LinkSet, ingest: Ingest, recorder: Recorder, *, duration_s: float | None = None,
                  stop: threading.Event | None = None, status=None) -> RecordSummary:
     """The live loop: every chunk from the links is recorded, then fed to the ingest (whose listeners,
-    the recorder among them, see the states). Ends at `duration_s`, when `stop` is set, when every
-    link is an exhausted recording, or on KeyboardInterrupt."""
+    the recorder among them, see the states). Ends at `duration_s`, when `stop` is set (checked at
+    least every 0.1 s), when every link is an exhausted recording, or on KeyboardInterrupt."""
     summary = RecordSummary()
     t0 = time.monotonic()
     next_status = t0 + _STATUS_EVERY_S
     try:
-        while not (stop is not None and stop.is_set()):
+        while True:
+            if stop is not None and stop.is_set():
+                summary.stopped_by = "stop"
+                break
             now = time.monotonic()
             if duration_s is not None and now - t0 >= duration_s:
                 summary.stopped_by = "duration"
@@ -153,10 +156,6 @@ def _status(elapsed: float, summary: RecordSummary, ingest: Ingest) -> None:
           f"{ingest.stats.bad_frames} bad frames", file=sys.stderr)
 
 
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 @command
 def run(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 0:
@@ -166,9 +165,16 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_log_path()
     if args.out is not None and args.out.exists():
         raise UsageError(f"{args.out} exists; choose another --out")
-    # SIGTERM finishes the file as Ctrl-C does; SIGINT explicitly too, since a shell's background
-    # job starts with SIGINT ignored
-    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # SIGINT and SIGTERM set an event that the loop checks, rather than raising in the middle of a
+    # write; SIGINT explicitly, since a shell's background job starts with it ignored
+    stop = threading.Event()
+    got: list[str] = []
+
+    def on_signal(signum, frame) -> None:
+        got.append(signal.Signals(signum).name)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     child = None
     links = LinkSet()
     try:
@@ -187,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"recording {', '.join(links.links)} to {out} (Ctrl-C to stop)", file=sys.stderr)
         with Recorder(out, metadata=meta) as recorder:
             ingest.listeners.append(recorder)
-            summary = record_links(links, ingest, recorder, duration_s=args.duration, status=_status)
+            summary = record_links(links, ingest, recorder, duration_s=args.duration, stop=stop, status=_status)
             counts = recorder.message_counts()
     except LinkError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -200,5 +206,6 @@ def run(args: argparse.Namespace) -> int:
         links.close()
     robots = ", ".join(f"uav{s}" for s in sorted(ingest.robots)) or "no robots"
     print(f"{out}: {counts.get('/mavlink/rx', 0)} chunks in {summary.seconds:.1f} s ({robots}; "
-          f"{ingest.stats.bad_frames} bad frames); stopped by {summary.stopped_by}", file=sys.stderr)
+          f"{ingest.stats.bad_frames} bad frames); stopped by {got[0] if got else summary.stopped_by}",
+          file=sys.stderr)
     return 0
