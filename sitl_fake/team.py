@@ -72,9 +72,7 @@ class TeamTask:
             self.dwell_left -= dt
             self.rate = 0.0
             return
-        # the team slows for corners and stops like a PX4 mission does, but never quite to a standstill
-        limit = self.route.speed_limit(self.s, CORNER_SPEED, PLAN_ACCEL)
-        speed = min(statistics.median(flying), max(limit, MIN_SPEED))
+        speed = min(statistics.median(flying), self.speed_limit(self.s))
         s = self.s + speed * dt
         stop = self.route.next_stop(self.s + 1e-6)
         if stop is not None and s >= stop:
@@ -85,6 +83,11 @@ class TeamTask:
                 self.dwell_left = self.dwell_s
         self.rate = (s - self.s) / dt
         self.s = s
+
+    def speed_limit(self, s: float) -> float:
+        """Fastest speed along the route at s: slowing for corners and stops like a PX4 mission does,
+        but never quite to a standstill."""
+        return max(self.route.speed_limit(s, CORNER_SPEED, PLAN_ACCEL), MIN_SPEED)
 
     def _at_route_end(self) -> None:
         if self.then == "patrol":

@@ -32,7 +32,7 @@ CATCH_UP_GAIN = 0.3  # 1/s: how hard a vehicle behind its slot along the route c
 DRIFT_RATE = 0.5  # m/s: how fast a drift fault moves the vehicle off its slot
 LAND_SLOW_BELOW = 5.0  # m: height under which landing slows to MPC_LAND_SPEED
 FORCED_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces a disarm in the air
-RESULT = mavlink  # MAV_RESULT_* constants
+ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED  # what the commands return
 
 Vec3 = tuple[float, float, float]
 
@@ -155,16 +155,16 @@ class Vehicle:
     # ---- commands (each returns a MAV_RESULT) --------------------------------------------------
     def arm(self) -> int:
         if self.armed:
-            return RESULT.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         if self.remaining <= 0.03:
             self.notify("Arming denied: battery empty", mavlink.MAV_SEVERITY_CRITICAL)
-            return RESULT.MAV_RESULT_DENIED
+            return DENIED
         self.armed = True
         self.landed_since = float("inf")  # no auto-disarm before a landing
         self.notify("Armed by external command")
         if self.mode is FlightMode.MISSION:
             self._leave_ground()
-        return RESULT.MAV_RESULT_ACCEPTED
+        return ACCEPTED
 
     def _leave_ground(self) -> None:
         self.landed = False
@@ -174,32 +174,32 @@ class Vehicle:
 
     def disarm(self, force: bool) -> int:
         if not self.armed:
-            return RESULT.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         if not self.landed and not force:
-            return RESULT.MAV_RESULT_DENIED
+            return DENIED
         self.armed = False
         self.notify("Disarmed by external command")
-        return RESULT.MAV_RESULT_ACCEPTED
+        return ACCEPTED
 
     def takeoff(self, height: float | None = None) -> int:
         """Climb to `height` above home (default MIS_TAKEOFF_ALT), then hold."""
         if not self.armed or not self.landed:
-            return RESULT.MAV_RESULT_DENIED
+            return DENIED
         height = self.params["MIS_TAKEOFF_ALT"] if height is None else height
         self.takeoff_d = self.home[2] - min(max(height, 0.5), 500.0)
         self.hold_ref = (self.n, self.e, self.d)
         self.mode = FlightMode.TAKEOFF
         self.landed = False
         self.notify("Takeoff detected")
-        return RESULT.MAV_RESULT_ACCEPTED
+        return ACCEPTED
 
     def set_mode(self, mode: FlightMode) -> int:
         if mode is FlightMode.TAKEOFF:
             return self.takeoff()
         if mode is FlightMode.RTL and self.landed:
-            return RESULT.MAV_RESULT_DENIED
+            return DENIED
         if mode is self.mode:
-            return RESULT.MAV_RESULT_ACCEPTED
+            return ACCEPTED
         self.mode = mode
         self.hold_ref = (self.n, self.e, self.d)
         self.rtl_phase = "climb" if mode is FlightMode.RTL else ""
@@ -208,7 +208,7 @@ class Vehicle:
             self.s = self.team.s  # (re)join the team where it is now
             if self.landed and self.armed:
                 self._leave_ground()
-        return RESULT.MAV_RESULT_ACCEPTED
+        return ACCEPTED
 
     def start_mission(self) -> None:
         """Fly the team task from the ground: mission mode, then arm (the scenario's autonomous start)."""
@@ -277,7 +277,7 @@ class Vehicle:
             own = speed * (stall if stall is not None else 1.0)
             cap = own if own < team.rate - 1e-6 else p["MPC_XY_VEL_MAX"]  # slower than the team: falls behind
             ds = min(max(team.rate + CATCH_UP_GAIN * (team.s - self.s), 0.0), cap)
-        ds = min(ds, p["MPC_XY_VEL_MAX"])
+        ds = min(ds, p["MPC_XY_VEL_MAX"], team.speed_limit(self.s))  # catching up or surging, corners still slow it
         self.s = min(self.s + ds * dt, team.route.length)
         n, e, tn, te = team.route.at(self.s)
         if self.s >= team.route.length:
