@@ -10,6 +10,9 @@ count as garbage.
 from __future__ import annotations
 
 import logging
+import mmap
+import os
+import re
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -23,6 +26,7 @@ MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
 _SIGNED = 0x01  # MAVLink2 incompat flag: a 13-byte signature follows the CRC
 _TS = struct.Struct(">Q")
+_START = re.compile(b"[\xfd\xfe]")
 
 # Timestamps outside 2001..2100 are not µs since the epoch: such a "record" is garbage.
 _TS_MIN_US = 1_000_000_000_000_000
@@ -77,7 +81,13 @@ class TlogReader:
             raise TlogFormatError(f"{self.path}: not a tlog (no timestamped MAVLink frame at the start)")
 
     def __iter__(self) -> Iterator[RawChunk]:
-        data = self.path.read_bytes()
+        with open(self.path, "rb") as f:
+            if os.fstat(f.fileno()).st_size == 0:
+                return
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:  # paged in as read
+                yield from self._records(data)
+
+    def _records(self, data: mmap.mmap) -> Iterator[RawChunk]:
         link, n = str(self.path), len(data)
         pos, last_us = 0, None
         while pos < n:
@@ -129,10 +139,10 @@ class TlogReader:
         payloads almost never mimic."""
         pos, n = start, len(data)
         while pos < n:
-            hits = [h for h in (data.find(b"\xfd", pos + 8), data.find(b"\xfe", pos + 8)) if h >= 0]
-            if not hits:
+            hit = _START.search(data, pos + 8)
+            if hit is None:
                 return n
-            cand = min(hits) - 8
+            cand = hit.start() - 8
             if self._starts_record(data, cand, last_us):
                 end = self._frame_end(data, cand)
                 if end >= n or self._starts_record(data, end, last_us):
@@ -171,7 +181,8 @@ class TlogWriter:
         while i < n:
             flen = frame_length(buf, i)
             if flen == 0:
-                nxt = min((h for h in (buf.find(b"\xfd", i), buf.find(b"\xfe", i)) if h >= 0), default=n)
+                hit = _START.search(buf, i)
+                nxt = n if hit is None else hit.start()
                 self.skipped_bytes += nxt - i
                 i = nxt
                 continue
