@@ -256,3 +256,10 @@ def test_record_with_duration_ends_by_itself(tmp_path):
     (meta,) = [m.metadata for m in make_reader(open(out, "rb")).iter_metadata()]
     assert meta["source"] == "fake SITL" and meta["links"].count("udpin:") == 2
     assert os.path.getsize(out) > 1000
+
+
+def test_record_stops_with_an_error_when_the_fake_sitl_fails(tmp_path):
+    out = tm("record", "--vehicles", "300", "--out", tmp_path / "x.mcap", timeout=60)  # the SITL allows 250
+    assert out.returncode == 1 and "the fake SITL exited with status" in out.stderr, out.stderr
+    assert "stopped by the fake SITL exiting" in out.stderr and "Traceback" not in out.stderr
+    assert McapRawReader(tmp_path / "x.mcap").cut_short is None  # still a finished (empty) file

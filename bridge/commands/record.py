@@ -114,8 +114,19 @@ class SitlChild:
     proc: subprocess.Popen
     log: BinaryIO
 
-    def stop(self) -> None:
-        """Stop it; if it had died by itself, show the last line it wrote."""
+    def watch(self, stop: threading.Event, reasons: list[str]) -> None:
+        """Set `stop` if the simulator exits by itself: there is nothing left to record."""
+
+        def wait() -> None:
+            self.proc.wait()
+            if not stop.is_set():
+                reasons.append("the fake SITL exiting")
+                stop.set()
+
+        threading.Thread(target=wait, name="sitl-watch", daemon=True).start()
+
+    def stop(self) -> bool:
+        """Stop it; if it had failed by itself, show the last line it wrote and return True."""
         died = self.proc.poll()
         if died is None:
             self.proc.terminate()
@@ -127,9 +138,10 @@ class SitlChild:
         elif died != 0:
             self.log.seek(0)
             lines = self.log.read().decode(errors="replace").strip().splitlines()
-            print(f"warning: the fake SITL exited with status {died}" + (f": {lines[-1]}" if lines else ""),
+            print(f"error: the fake SITL exited with status {died}" + (f": {lines[-1]}" if lines else ""),
                   file=sys.stderr)
         self.log.close()
+        return bool(died)
 
 
 def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int) -> SitlChild:
@@ -168,14 +180,15 @@ def run(args: argparse.Namespace) -> int:
     # SIGINT and SIGTERM set an event that the loop checks, rather than raising in the middle of a
     # write; SIGINT explicitly, since a shell's background job starts with it ignored
     stop = threading.Event()
-    got: list[str] = []
+    reasons: list[str] = []  # why the recording stopped, if not by itself
 
     def on_signal(signum, frame) -> None:
-        got.append(signal.Signals(signum).name)
+        reasons.append(signal.Signals(signum).name)
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     child = None
+    sitl_failed = False
     links = LinkSet()
     try:
         if args.connect:
@@ -186,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
             for link in opened:
                 links.add(link)
             child = start_fake_sitl(args.vehicles, args.speedup, args.seed, base)
+            child.watch(stop, reasons)
         ingest = Ingest(IngestConfig())
         meta = {"links": " ".join(links.links), "command": " ".join(sys.argv),
                 "source": "fake SITL" if child else "connect"}
@@ -202,10 +216,10 @@ def run(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if child is not None:
-            child.stop()
+            sitl_failed = child.stop()
         links.close()
     robots = ", ".join(f"uav{s}" for s in sorted(ingest.robots)) or "no robots"
     print(f"{out}: {counts.get('/mavlink/rx', 0)} chunks in {summary.seconds:.1f} s ({robots}; "
-          f"{ingest.stats.bad_frames} bad frames); stopped by {got[0] if got else summary.stopped_by}",
+          f"{ingest.stats.bad_frames} bad frames); stopped by {reasons[0] if reasons else summary.stopped_by}",
           file=sys.stderr)
-    return 0
+    return 1 if sitl_failed else 0
