@@ -1,14 +1,15 @@
 """Benchmark of bridge ingest (decode + state + windows), and the simulated team it runs on.
 
-    python -m bridge.bench_ingest [--vehicles 6] [--seconds 120] [--repeats 5]
-                                  [--live-vehicles 100] [--live-seconds 20]
+    python -m bridge.bench_ingest [--vehicles 6] [--seconds 120] [--repeats 5] [--tlog FILE]
+                                  [--live-vehicles 100] [--live-seconds 20] [--stagger-ms 0 7]
 
 Prints, from one run:
 
 1. **Ingest rate vs bare parse**: the same pre-encoded bytes (a formation team at PX4-like rates, one
    datagram per frame) through pymavlink's `parse_buffer` (one parser per link, nothing else) and
    through `Ingest.feed`; medians over interleaved repeats, messages per CPU-second, and the ratio
-   (target: ingest costs at most 1.5x the bare parse).
+   (target: ingest costs at most 1.5x the bare parse). The simulated team sends only types the bridge
+   reads, the worst case; `--tlog FILE` compares on a real recording instead.
 2. **100 vehicles at 10 Hz, live**: a child process sends the team's datagrams over UDP on 127.0.0.1
    at real-time pace to ten ports (the PX4 layout, vehicles above 9 share the last); this process reads
    them with a LinkSet and feeds an Ingest. Prints the CPU share of this process (CPU-seconds per
@@ -23,8 +24,10 @@ Tests use them to build traffic with exactly the faults they need.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import multiprocessing
+import os
 import socket
 import statistics
 import sys
@@ -172,10 +175,16 @@ def cpu_seconds(fn, chunks) -> tuple[float, int]:
     return time.process_time() - t0, n
 
 
-def bench_rate(vehicles: int, seconds: float, repeats: int) -> None:
-    chunks = list(team_stream(vehicles, seconds))
-    print(f"1. ingest vs bare parse: {vehicles} vehicles, {seconds:.0f} s of telemetry, "
-          f"{len(chunks)} frames, {repeats} interleaved repeats (CPU time)")
+def bench_rate(vehicles: int, seconds: float, repeats: int, tlog: str | None = None) -> None:
+    if tlog:
+        from bridge.tlog import read_chunks
+
+        chunks = list(read_chunks(tlog))
+        what = f"{tlog} ({len(chunks)} records)"
+    else:
+        chunks = list(team_stream(vehicles, seconds))
+        what = f"{vehicles} vehicles, {seconds:.0f} s of telemetry, {len(chunks)} frames (all of types it reads)"
+    print(f"1. ingest vs bare parse: {what}, {repeats} interleaved repeats (CPU time)")
     bare, ours = [], []
     for _ in range(repeats):
         t, n_bare = cpu_seconds(bare_parse, chunks)
@@ -271,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vehicles", type=int, default=6, help="team size for the rate comparison")
     ap.add_argument("--seconds", type=float, default=120.0, help="telemetry seconds for the rate comparison")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--tlog", help="compare on this recording's bytes instead of the simulated team")
     ap.add_argument("--live-vehicles", type=int, default=100)
     ap.add_argument("--live-seconds", type=float, default=20.0)
     ap.add_argument("--stagger-ms", type=int, nargs="+", default=[0, 7],
@@ -278,9 +288,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if min(args.vehicles, args.repeats, args.live_vehicles) < 1 or min(args.seconds, args.live_seconds) <= 0:
         ap.error("counts and durations must be positive")
+    if args.tlog and not os.path.isfile(args.tlog):
+        ap.error(f"no such file: {args.tlog}")
+    logging.getLogger("bridge").setLevel(logging.ERROR)  # a damaged log's warnings are not the figures
     print(f"bridge ingest benchmark (python {sys.version.split()[0]}, {multiprocessing.cpu_count()} cores; "
           "figures are noisy on a shared machine)")
-    bench_rate(args.vehicles, args.seconds, args.repeats)
+    try:
+        bench_rate(args.vehicles, args.seconds, args.repeats, args.tlog)
+    except ValueError as e:  # a file that is not a tlog
+        print(f"bench_ingest: {e}", file=sys.stderr)
+        return 1
     for stagger in args.stagger_ms:
         bench_live(args.live_vehicles, args.live_seconds, stagger)
     return 0
