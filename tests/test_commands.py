@@ -223,6 +223,9 @@ def test_record_finishes_the_file_on_sigint_and_sigterm(tmp_path, sig):
     with open(out, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert {"/mavlink/rx", "/uav1/state", "/uav1/location", "/uav3/location"} <= topics
+    if (BIN / "rerun").exists():  # an independent reader agrees the file is whole
+        check = subprocess.run([BIN / "rerun", "mcap", "check", out], capture_output=True, text=True, timeout=120)
+        assert check.returncode == 0, check.stderr
     time.sleep(0.5)
     assert sitl_children(port) == []  # the fake SITL was stopped with it
     report = json.loads(tm("inspect", out, "--json").stdout)
