@@ -147,6 +147,8 @@ class Recorder:
         self.config = config
         self.clock = clock
         self.flushes = 0  # chunks written by flush()
+        self.error: OSError | None = None  # the file could not be written (disk full...): recording stopped
+        self.dropped = 0  # messages not written because of `error`
         self._file: BinaryIO = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=config.chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="uav-trust-monitor bridge")
@@ -219,8 +221,12 @@ class Recorder:
     def flush(self) -> None:
         """Close the open chunk and hand everything to the OS (survives a SIGKILL from here on)."""
         with self._lock:
-            if self._dirty and not self._closed:
-                self._writer.flush()
+            if self._dirty and not self._closed and self.error is None:
+                try:
+                    self._writer.flush()
+                except OSError as err:
+                    self._failed(err)
+                    return
                 self._dirty = False
                 self.flushes += 1
 
@@ -241,8 +247,12 @@ class Recorder:
             if self._closed:
                 return
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            try:
+                if self.error is None:
+                    self._writer.finish()
+                self._file.close()
+            except OSError as err:
+                self._failed(err)
 
     def __enter__(self) -> Recorder:
         return self
@@ -255,10 +265,22 @@ class Recorder:
     def _add(self, cid: int, log_time: int, data: bytes) -> None:
         if self._closed:
             return
+        if self.error is not None:
+            self.dropped += 1
+            return
         seq = self._seq.get(cid, 0)
         self._seq[cid] = seq + 1
-        self._writer.add_message(cid, log_time, data, log_time, seq)
+        try:
+            self._writer.add_message(cid, log_time, data, log_time, seq)  # writes when a chunk fills
+        except OSError as err:
+            self._failed(err)
         self._dirty = True
+
+    def _failed(self, err: OSError) -> None:
+        if self.error is None:
+            self.error = err
+            log.error("%s: cannot write (%s); recording stopped, the file keeps what was flushed",
+                      self.path, err.strerror or err)
 
     def _json_channel(self, topic: str, schema: dict, schema_name: str | None) -> int:
         if topic in self._topics:

@@ -130,3 +130,35 @@ def test_recover_refuses_a_file_that_is_not_mcap(tmp_path):
     src.write_bytes(os.urandom(1000))
     with pytest.raises(LogFormatError):
         recover(src, tmp_path / "y.mcap")
+
+
+# Writes until the file-size limit (RLIMIT_FSIZE, as a full disk would) makes writes fail.
+FULL_DISK_WRITER = """
+import resource, signal, sys, time
+from bridge.frames import RawChunk
+from bridge.mcap_log import Recorder, RecorderConfig
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # get EFBIG errors instead of being killed
+resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+rec = Recorder(sys.argv[1], RecorderConfig(flush_s=0.05))
+n = 0
+while rec.error is None and n < 2_000_000:
+    rec.write_raw(RawChunk("udpin:127.0.0.1:14540", 10**18 + n, n.to_bytes(4, "little") * 8 + bytes(range(256))))
+    n += 1
+    if n % 500 == 0:
+        time.sleep(0.01)  # let the flush timer run
+rec.write_raw(RawChunk("udpin:127.0.0.1:14540", 10**18 + n, b"after the error"))
+rec.close()
+print(n, rec.dropped, rec.error.errno if rec.error else None)
+"""
+
+
+def test_a_write_error_stops_recording_cleanly_and_keeps_what_was_flushed(tmp_path):
+    path = tmp_path / "full.mcap"
+    out = subprocess.run([sys.executable, "-c", FULL_DISK_WRITER, path], capture_output=True, text=True,
+                         timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    written, dropped, errno_ = map(lambda x: None if x == "None" else int(x), out.stdout.split())
+    assert errno_ == 27 and dropped >= 1  # EFBIG; the write after the error was counted, not attempted
+    assert "cannot write" in out.stderr and out.stderr.count("cannot write") == 1 and "Traceback" not in out.stderr
+    kept = numbered(McapRawReader(path))
+    assert kept == list(range(len(kept))) and 0 < len(kept) < written

@@ -51,7 +51,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 class RecordSummary:
     chunks: int = 0
     seconds: float = 0.0
-    stopped_by: str = "end"  # "end" (recordings read) | "stop" (the event) | "duration" | "interrupt"
+    stopped_by: str = "end"  # "end" (recordings read) | "stop" (the event) | "duration" | "interrupt" | "a write error"
 
 
 def record_links(links: LinkSet, ingest: Ingest, recorder: Recorder, *, duration_s: float | None = None,
@@ -72,6 +72,9 @@ def record_links(links: LinkSet, ingest: Ingest, recorder: Recorder, *, duration
                 summary.stopped_by = "duration"
                 break
             if links.exhausted:
+                break
+            if recorder.error is not None:
+                summary.stopped_by = "a write error"
                 break
             chunks = links.read(0.1)
             for chunk in chunks:
@@ -222,4 +225,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{out}: {counts.get('/mavlink/rx', 0)} chunks in {summary.seconds:.1f} s ({robots}; "
           f"{ingest.stats.bad_frames} bad frames); stopped by {reasons[0] if reasons else summary.stopped_by}",
           file=sys.stderr)
-    return 1 if sitl_failed else 0
+    if recorder.error is not None:
+        print(f"error: {out}: {recorder.error.strerror or recorder.error}; {recorder.dropped} messages "
+              "not written", file=sys.stderr)
+    return 1 if sitl_failed or recorder.error is not None else 0
