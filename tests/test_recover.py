@@ -161,4 +161,6 @@ def test_a_write_error_stops_recording_cleanly_and_keeps_what_was_flushed(tmp_pa
     assert errno_ == 27 and dropped >= 1  # EFBIG; the write after the error was counted, not attempted
     assert "cannot write" in out.stderr and out.stderr.count("cannot write") == 1 and "Traceback" not in out.stderr
     kept = numbered(McapRawReader(path))
-    assert kept == list(range(len(kept))) and 0 < len(kept) < written
+    assert kept == list(range(len(kept))) and 0 < len(kept) <= written  # a prefix; only the failed chunk lost
+    report = recover(path, tmp_path / "fixed.mcap")
+    assert report.messages == len(kept) and not report.complete

@@ -216,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     finally:
+        stop.set()  # from here on the simulator's exit is ours, not news
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if child is not None:
