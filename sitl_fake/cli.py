@@ -21,6 +21,7 @@ from sitl_fake.telemetry import STREAM_RATES
 
 log = logging.getLogger("sitl_fake")
 STATUS_EVERY_S = 10.0  # wall seconds between status lines
+SIGNAL_POLL_S = 0.1  # how soon a stop signal is acted on
 
 EPILOG = f"""\
 fault specs: SYSID:KIND@ONSET[:MAGNITUDE][+DURATION]   (ONSET, DURATION in simulated seconds)
@@ -150,18 +151,26 @@ def run(args: argparse.Namespace) -> int:
         return 0
     sitl = FakeSitl(config)
 
+    stop_signals: list[int] = []
+
     def on_signal(signum, _frame) -> None:
-        log.info("stopping (%s)", "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
-        sitl.request_stop()
+        # no locks in here: a second signal can arrive while this handler runs (a lock taken here,
+        # e.g. by Event.set, then deadlocks the process with itself)
+        stop_signals.append(signum)
 
     # explicit handlers: Ctrl-C must work even when started from a script that ignores SIGINT
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     sitl.start()
-    wall0 = time.monotonic()
-    while sitl.running:
-        sitl.join(STATUS_EVERY_S)
-        log.info("%s", _status(sitl, wall0))
+    wall0 = last_status = time.monotonic()
+    while sitl.running and not stop_signals:
+        sitl.join(SIGNAL_POLL_S)
+        if time.monotonic() - last_status >= STATUS_EVERY_S:
+            last_status = time.monotonic()
+            log.info("%s", _status(sitl, wall0))
+    if stop_signals:
+        signum = stop_signals[0]
+        log.info("stopping (%s)", "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
     sitl.stop()
     log.info("stopped at t=%.1f s simulated", sitl.sim_time)
     return 0

@@ -170,7 +170,7 @@ class FakeSitl:
             self._thread.join(timeout)
 
     def request_stop(self) -> None:
-        """Ask the loop to end (safe from a signal handler or another thread)."""
+        """Ask the loop to end (from another thread; a signal handler should set a flag instead)."""
         self._stop.set()
 
     def stop(self) -> None:

@@ -55,7 +55,7 @@ class RecordSummary:
 
 
 def record_links(links: LinkSet, ingest: Ingest, recorder: Recorder, *, duration_s: float | None = None,
-                 stop: threading.Event | None = None, status=None) -> RecordSummary:
+                 stop: StopFlag | threading.Event | None = None, status=None) -> RecordSummary:
     """The live loop: every chunk from the links is recorded, then fed to the ingest (whose listeners,
     the recorder among them, see the states). Ends at `duration_s`, when `stop` is set (checked at
     least every 0.1 s), when every link is an exhausted recording, or on KeyboardInterrupt."""
@@ -110,6 +110,20 @@ def open_port_block(n: int, host: str = "127.0.0.1") -> tuple[int, list[Link]]:
     raise LinkError(f"no block of {n} free UDP ports found on {host}")
 
 
+class StopFlag:
+    """Why the recording should stop. Lock-free, so a signal handler may set it: a threading.Event
+    takes a lock, and a second signal arriving inside the handler then deadlocks the process."""
+
+    def __init__(self) -> None:
+        self.reasons: list[str] = []
+
+    def set(self, reason: str) -> None:
+        self.reasons.append(reason)
+
+    def is_set(self) -> bool:
+        return bool(self.reasons)
+
+
 @dataclass
 class SitlChild:
     """The bundled fake SITL as a child process; its stderr is kept in `log`, shown only if it fails."""
@@ -117,14 +131,13 @@ class SitlChild:
     proc: subprocess.Popen
     log: BinaryIO
 
-    def watch(self, stop: threading.Event, reasons: list[str]) -> None:
+    def watch(self, stop: "StopFlag") -> None:
         """Set `stop` if the simulator exits by itself: there is nothing left to record."""
 
         def wait() -> None:
             self.proc.wait()
             if not stop.is_set():
-                reasons.append("the fake SITL exiting")
-                stop.set()
+                stop.set("the fake SITL exiting")
 
         threading.Thread(target=wait, name="sitl-watch", daemon=True).start()
 
@@ -180,14 +193,12 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_log_path()
     if args.out is not None and args.out.exists():
         raise UsageError(f"{args.out} exists; choose another --out")
-    # SIGINT and SIGTERM set an event that the loop checks, rather than raising in the middle of a
+    # SIGINT and SIGTERM set a flag that the loop checks, rather than raising in the middle of a
     # write; SIGINT explicitly, since a shell's background job starts with it ignored
-    stop = threading.Event()
-    reasons: list[str] = []  # why the recording stopped, if not by itself
+    stop = StopFlag()
 
     def on_signal(signum, frame) -> None:
-        reasons.append(signal.Signals(signum).name)
-        stop.set()
+        stop.set(signal.Signals(signum).name)
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     child = None
@@ -202,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
             for link in opened:
                 links.add(link)
             child = start_fake_sitl(args.vehicles, args.speedup, args.seed, base)
-            child.watch(stop, reasons)
+            child.watch(stop)
         ingest = Ingest(IngestConfig())
         meta = {"links": " ".join(links.links), "command": " ".join(sys.argv),
                 "source": "fake SITL" if child else "connect"}
@@ -211,12 +222,13 @@ def run(args: argparse.Namespace) -> int:
         with Recorder(out, metadata=meta) as recorder:
             ingest.listeners.append(recorder)
             summary = record_links(links, ingest, recorder, duration_s=args.duration, stop=stop, status=_status)
+            why = stop.reasons[0] if stop.is_set() else summary.stopped_by
             counts = recorder.message_counts()
     except LinkError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     finally:
-        stop.set()  # from here on the simulator's exit is ours, not news
+        stop.set("end")  # from here on the simulator's exit is ours, not news
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if child is not None:
@@ -224,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
         links.close()
     robots = ", ".join(f"uav{s}" for s in sorted(ingest.robots)) or "no robots"
     print(f"{out}: {counts.get('/mavlink/rx', 0)} chunks in {summary.seconds:.1f} s ({robots}; "
-          f"{ingest.stats.bad_frames} bad frames); stopped by {reasons[0] if reasons else summary.stopped_by}",
+          f"{ingest.stats.bad_frames} bad frames); stopped by {why}",
           file=sys.stderr)
     if recorder.error is not None:
         print(f"error: {out}: {recorder.error.strerror or recorder.error}; {recorder.dropped} messages "
