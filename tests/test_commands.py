@@ -255,6 +255,8 @@ def test_record_with_duration_ends_by_itself(tmp_path):
     done = tm("record", "--vehicles", "2", "--speedup", "5", "--duration", "3", "--out", out)
     assert done.returncode == 0, done.stderr
     assert "stopped by duration" in done.stderr
+    # it ends with inspect's report of the finished file: one row per robot
+    assert [line.split()[0] for line in done.stdout.splitlines() if "QUADROTOR" in line] == ["1", "2"]
     assert McapRawReader(out).cut_short is None and len(list(McapRawReader(out))) > 0
     (meta,) = [m.metadata for m in make_reader(open(out, "rb")).iter_metadata()]
     assert meta["source"] == "fake SITL" and meta["links"].count("udpin:") == 2

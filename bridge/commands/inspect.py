@@ -97,11 +97,11 @@ def render(report: dict) -> str:
         lines.append(f"  {'sysid':>5}  {'type':<14} {'messages':>9} {'duration_s':>10} {'windows':>7} "
                      f"{'loss_%':>7} {'corrupt':>7}")
         for r in report["robots"]:
-            lines.append(f"  {r['sysid']:>5}  {str(r['vehicle_type']):<14} {r['messages']:>9} "
+            lines.append(f"  {r['sysid']:>5}  {r['vehicle_type'] or '-':<14} {r['messages']:>9} "
                          f"{r['duration_s']:>10.1f} {r['windows']:>7} {r['loss_pct']:>7.2f} {r['corrupt']:>7}")
     lines.append("other components:" if report["others"] else "other components: none")
     for o in report["others"]:
-        lines.append(f"  sysid {o['sysid']:>3} compid {o['compid']:>3}  {str(o['type']):<20} {o['messages']:>7} messages")
+        lines.append(f"  sysid {o['sysid']:>3} compid {o['compid']:>3}  {o['type'] or '-':<20} {o['messages']:>7} messages")
     bad = {k: v for k, v in report["corrupt"].items() if v}
     lines.append("bad input: " + (", ".join(f"{k} {v}" for k, v in bad.items()) if bad else "none")
                  + f"; unknown msgid {report['unknown_msgid']}")

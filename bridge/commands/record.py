@@ -7,7 +7,8 @@ times a second each) as the bridge's ingest sees them, so Foxglove shows the tea
 Without --connect it starts the bundled fake SITL (`python -m sitl_fake.cli`) on free loopback ports
 and records its API streams. Ctrl-C (or SIGTERM, or the end of --duration) stops the recording and
 finishes the file; a recorder killed harder loses at most the last half second
-(`trust-monitor recover` rebuilds the file; replay and inspect read it as it is).
+(`trust-monitor recover` rebuilds the file; replay and inspect read it as it is). At the end it
+prints what `trust-monitor inspect` says of the finished file.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-from bridge.commands import UsageError, command
+from bridge.commands import UsageError, command, inspect
 from bridge.ingest import Ingest, IngestConfig
 from bridge.links import Link, LinkError, LinkSet, open_link
 from bridge.mcap_log import Recorder, default_log_path
@@ -241,4 +242,8 @@ def run(args: argparse.Namespace) -> int:
     if recorder.error is not None:
         print(f"error: {out}: {recorder.error.strerror or recorder.error}; {recorder.dropped} messages "
               "not written", file=sys.stderr)
-    return 1 if sitl_failed or recorder.error is not None else 0
+    if sitl_failed or recorder.error is not None:
+        return 1
+    # what a replay of the finished file holds: proof that it reads back, and the per-robot summary
+    print(inspect.render(inspect.summarise(out, IngestConfig())))
+    return 0
