@@ -19,7 +19,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, is_dataclass
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -35,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from bridge.frames import RawChunk
+from bridge.json_safe import json_safe, plain
 
 log = logging.getLogger(__name__)
 
@@ -74,30 +75,9 @@ def json_bytes(obj: Any) -> bytes:
     """Compact JSON of dicts, lists, numbers, numpy values and dataclasses; NaN and infinities (not
     JSON) become null."""
     try:
-        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_plain).encode()
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=plain).encode()
     except ValueError:
-        return json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False, default=_plain).encode()
-
-
-def _plain(obj: Any) -> Any:
-    """json.dumps fallback: numpy arrays and scalars via tolist(), dataclasses as dicts."""
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return asdict(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if hasattr(obj, "tolist") or (is_dataclass(obj) and not isinstance(obj, type)):
-        return _finite(_plain(obj))
-    return obj
+        return json.dumps(json_safe(obj), separators=(",", ":"), allow_nan=False, default=plain).encode()
 
 
 def schema_from_sample(obj: Any) -> dict:

@@ -30,6 +30,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge.decode import MSG_IDS
+from bridge.json_safe import json_safe
 from bridge.link_health import RobotLink
 
 TWO_PI = 2.0 * math.pi
@@ -182,20 +183,8 @@ class RobotState:
             "conflict": self.conflict, "messages": self.messages, "windows": self.windows,
             "link": self.link.to_json(self.link.last_heard_ns if now_ns is None else now_ns),
         }
-        return _finite(out)
+        return json_safe(out)
 
-
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-# ---------------------------------------------------------------- updates, one function per message
 
 def _finite_all(*values: float) -> bool:
     # one NaN or inf makes the sum non-finite (so would an overflow, which is no valid value either)
