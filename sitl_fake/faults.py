@@ -78,22 +78,29 @@ class FaultSchedule:
     """One vehicle's faults: which are active now, and which started or ended since the last step."""
 
     def __init__(self, specs: list[FaultSpec]):
-        self.specs = sorted(specs, key=lambda f: f.onset)
+        self.pending = sorted(specs, key=lambda f: f.onset)  # not started yet, by onset
         self.active: dict[str, FaultSpec] = {}  # kind -> the spec in force (a later one of a kind replaces it)
 
     def advance(self, t: float) -> list[tuple[str, FaultSpec]]:
-        """Bring `active` up to time t; returns the ("onset" | "end", spec) transitions, in order."""
-        if not self.specs:
-            return []
+        """Bring `active` up to time t; returns the ("onset" | "end", spec) transitions, in order.
+
+        A spec that starts while another of its kind is active replaces it: the earlier one ends
+        there and does not come back.
+        """
         events = []
-        for spec in self.specs:
-            running = self.active.get(spec.kind) is spec
-            if not running and spec.onset <= t < spec.end:
-                self.active[spec.kind] = spec
-                events.append(("onset", spec))
-            elif running and t >= spec.end:
-                del self.active[spec.kind]
+        for kind, spec in list(self.active.items()):
+            if t >= spec.end:
+                del self.active[kind]
                 events.append(("end", spec))
+        while self.pending and self.pending[0].onset <= t:
+            spec = self.pending.pop(0)
+            if t >= spec.end:
+                continue  # over before a step saw it
+            replaced = self.active.get(spec.kind)
+            if replaced is not None:
+                events.append(("end", replaced))
+            self.active[spec.kind] = spec
+            events.append(("onset", spec))
         return events
 
     def magnitude(self, kind: str) -> float | None:

@@ -108,6 +108,23 @@ def test_fault_specs_parse_and_refuse_nonsense():
             FaultSpec.parse(bad)
 
 
+def test_a_later_fault_of_a_kind_replaces_the_earlier_one_once():
+    from sitl_fake.faults import FaultSchedule
+
+    forever, brief = FaultSpec.parse("1:drift@1"), FaultSpec.parse("1:drift@2:5+1")
+    schedule = FaultSchedule([brief, forever])
+    seen = {}
+    for step in range(100):
+        t = step * 0.05
+        for what, spec in schedule.advance(t):
+            seen.setdefault((what, str(spec)), []).append(round(t, 2))
+        if 2.0 <= t < 3.0:
+            assert schedule.magnitude("drift") == 5.0
+    assert seen == {("onset", str(forever)): [1.0], ("end", str(forever)): [2.0],
+                    ("onset", str(brief)): [2.0], ("end", str(brief)): [3.0]}
+    assert schedule.magnitude("drift") is None
+
+
 def test_scenarios_validate_with_clear_messages():
     with pytest.raises(ScenarioError, match="unknown scenario key"):
         Scenario.from_json({"altitde_m": 3})
