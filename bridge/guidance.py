@@ -193,14 +193,16 @@ class Guidance:
         action = ALIASES.get(action, action)
         link = robot.link.last_link if robot is not None else ""
         p = _Pending(sysid, action, command, params, link, now, now + self.timeout_s)
-        if not link or not self._send(p):
+        if not link:
             self._finish(p, "unsent", None, now)
             return p
-        with self._lock:
+        with self._lock:  # before sending: an ACK read by another thread must find it
             previous = self._pending.get((sysid, command))
-            if previous is not None:  # a newer command supersedes it
-                self._finish(previous, "timed_out", None, now)
             self._pending[(sysid, command)] = p
+        if previous is not None:  # a newer command supersedes it (outside the lock: _finish takes it)
+            self._finish(previous, "timed_out", None, now)
+        if not self._send(p):
+            self._finish(p, "unsent", None, now)
         return p
 
     def command(self, sysid: int, action: str, pump: Callable[[float], None] | None = None) -> CommandResult:

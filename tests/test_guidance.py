@@ -183,3 +183,33 @@ def test_encodings_and_keys():
     assert parse_signing_key("00" * 32) == bytes(32) and len(parse_signing_key("x")) == 32
     with pytest.raises(ValueError):
         parse_signing_key("  ")
+
+
+def test_a_newer_command_of_the_same_kind_supersedes_the_pending_one():
+    px4 = SimVehicle(7)
+    with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
+        out = {}
+
+        def both() -> None:  # hold and rtl are both DO_SET_MODE: one pending slot
+            out["hold"] = bridge.guidance.start(7, "hold")
+            out["rtl"] = bridge.guidance.start(7, "rtl")
+
+        worker = threading.Thread(target=both, daemon=True)
+        worker.start()
+        worker.join(5.0)
+        assert not worker.is_alive(), "start() hung superseding a pending command"
+        assert out["hold"].result.outcome == "timed_out" and not out["rtl"].done.is_set()
+        got = [m for m in received(vehicle, 0.1) if m.get_type() == "COMMAND_LONG"]
+        assert [m.param3 for m in got] == [3.0, 5.0]  # both went out
+
+
+def test_an_ack_arriving_while_the_command_is_being_sent_completes_it():
+    px4 = SimVehicle(7)
+    ack = px4.pack(mav.MAVLink_command_ack_message(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_ACCEPTED,
+                                                   target_system=250, target_component=190))
+    (ack_frame,) = FrameParser().parse(ack)
+    with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
+        # the vehicle answers before send() has even returned (another thread feeding the Ingest)
+        bridge.guidance.sender.on_tx = lambda chunk: bridge.guidance.on_frame(chunk, ack_frame)
+        result = bridge.guidance.command(7, "hold", pump=bridge.pump)
+    assert result.accepted and result.attempts == 1 and bridge.guidance.stray_acks == 0
