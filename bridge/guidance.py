@@ -264,7 +264,7 @@ class Guidance:
 
     def request_params(self, sysid: int, names: tuple[str, ...] = SLOT_PARAMS) -> int:
         """Ask a robot for parameters (the formation slot, by default); the PARAM_VALUE replies
-        update its state. Returns how many requests left."""
+        update its state. Returns how many requests were sent."""
         robot = self.robots.get(sysid)
         if robot is None or not robot.link.last_link:
             return 0
