@@ -66,7 +66,7 @@ class Scenario:
                 kw["vehicle_params"] = {int(k): dict(v) for k, v in kw["vehicle_params"].items()}
             if "faults" in kw:
                 kw["faults"] = tuple(FaultSpec.parse(f) for f in kw["faults"])
-        except (TypeError, ValueError) as exc:
+        except (AttributeError, TypeError, ValueError) as exc:
             raise ScenarioError(f"bad scenario: {exc}") from None
         scenario = cls(**kw)
         scenario.validate()
@@ -100,21 +100,31 @@ class Scenario:
         numbers = {"altitude_m": self.altitude_m, "takeoff_at_s": self.takeoff_at_s, "dwell_s": self.dwell_s,
                    "spacing_m": self.spacing_m, "boot_offset_max_s": self.boot_offset_max_s}
         for key, value in numbers.items():
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            if not (_finite(value) and value >= 0):
                 raise ScenarioError(f"{key} must be a number >= 0, got {value!r}")
         if self.altitude_m < 2:
             raise ScenarioError("altitude_m must be at least 2")
+        if not _finite(self.epoch_unix):
+            raise ScenarioError(f"epoch_unix must be a number of seconds, got {self.epoch_unix!r}")
+        home = self.home
+        if not (all(map(_finite, (home.lat, home.lon, home.alt))) and -90 < home.lat < 90 and -180 <= home.lon <= 180):
+            raise ScenarioError(f"home needs lat in (-90, 90), lon in [-180, 180] (deg) and alt (m), got {home}")
         if not (isinstance(self.n_targets, int) and 1 <= self.n_targets <= 20):
             raise ScenarioError(f"n_targets must be an integer in 1..20, got {self.n_targets!r}")
-        if self.city.blocks_n < 1 or self.city.blocks_e < 1 or self.city.block_m <= 0 or self.city.street_m <= 0:
-            raise ScenarioError("city needs at least one block each way and positive sizes")
-        if not 0 <= self.city.closed_fraction < 0.5:
+        city = self.city
+        if not (all(isinstance(b, int) and b >= 1 for b in (city.blocks_n, city.blocks_e))
+                and all(_finite(m) and m > 0 for m in (city.block_m, city.street_m))):
+            raise ScenarioError("city needs at least one block each way (whole numbers) and positive sizes")
+        if not (_finite(city.closed_fraction) and 0 <= city.closed_fraction < 0.5):
             raise ScenarioError("city.closed_fraction must be in [0, 0.5)")
+        if not (isinstance(self.team_params, dict) and isinstance(self.vehicle_params, dict)
+                and all(isinstance(v, dict) for v in self.vehicle_params.values())):
+            raise ScenarioError('team_params is {"NAME": value}, vehicle_params is {"SYSID": {"NAME": value}}')
         for where, params in [("team_params", self.team_params), *((f"vehicle_params.{k}", v) for k, v in self.vehicle_params.items())]:
             for name, value in params.items():
                 if name not in BY_NAME:
                     raise ScenarioError(f"{where}: unknown parameter {name!r}")
-                if not isinstance(value, (int, float)) or not math.isfinite(value):
+                if not _finite(value):
                     raise ScenarioError(f"{where}.{name} must be a finite number, got {value!r}")
 
     def formation(self, n: int) -> list[tuple[float, float, float]]:
@@ -129,6 +139,10 @@ class Scenario:
         mean_n = sum(s[0] for s in raw) / n
         mean_e = sum(s[1] for s in raw) / n
         return [(s[0] - mean_n, s[1] - mean_e, s[2]) for s in raw]
+
+
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
 
 
 def _slot(value) -> tuple[float, float, float]:

@@ -134,6 +134,15 @@ def test_scenarios_validate_with_clear_messages():
         Scenario.from_json({"team_params": {"TM_NOPE": 1}})
     with pytest.raises(ScenarioError, match="bad scenario"):
         Scenario.from_json({"home": {"lat": 1}})
+    # values of the wrong type are refused with a message, not a TypeError deep in the simulator
+    for bad, message in (({"home": {"lat": "x", "lon": 8.5, "alt": 400}}, "home needs lat"),
+                         ({"epoch_unix": "soon"}, "epoch_unix must be a number"),
+                         ({"city": {"blocks_n": "8"}}, "city needs at least one block"),
+                         ({"city": {"blocks_e": 2.5}}, "city needs at least one block"),
+                         ({"team_params": [1, 2]}, "team_params is"),
+                         ({"vehicle_params": [1]}, "bad scenario")):
+        with pytest.raises(ScenarioError, match=message):
+            Scenario.from_json(bad)
     with pytest.raises(ValueError, match="2 slots for 3 vehicles"):
         FakeSitl(SitlConfig(vehicles=3, scenario=Scenario(slots=((0, 0, 0), (5, 0, 0)))))
     slots = Scenario(slots=((0, 0), (10, 0), (0, 10))).formation(3)
