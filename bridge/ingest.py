@@ -214,19 +214,18 @@ class Ingest:
             return
         key = (chunk.link, sysid, f.compid)
         stream = self._streams.get(key) or self.health.stream(*key)
-        lost = stream.frame(f.seq)
         msg = f.msg
         robot = self.robots.get(sysid) if f.compid == 1 else None
-        new = False
+        new = robot is None and f.compid == 1 and f.msgid == _HEARTBEAT and is_vehicle(msg.type, msg.autopilot)
+        if new:  # before this frame is counted: the robot takes over the counts of the frames before it
+            robot = self._add_robot(sysid, chunk.link)
+        lost = stream.frame(f.seq)
         if robot is None:
-            if f.compid == 1 and f.msgid == _HEARTBEAT and is_vehicle(msg.type, msg.autopilot):
-                robot, new = self._add_robot(sysid, chunk.link), True
-            else:
-                self._other(sysid, f)
-                if msg is not None:
-                    for hook in self._hooks["on_frame"]:
-                        hook(chunk, f)
-                return
+            self._other(sysid, f)
+            if msg is not None:
+                for hook in self._hooks["on_frame"]:
+                    hook(chunk, f)
+            return
         now = chunk.recv_ns
         if self.health.robot_frame(robot.link, chunk.link, lost, now):
             if not robot.conflict:

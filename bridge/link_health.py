@@ -83,7 +83,8 @@ class LinkHealth:
         return s
 
     def add_robot(self, sysid: int) -> RobotLink:
-        """Start a robot's figures, counting its compid-1 frames seen before it was known a robot."""
+        """Start a robot's figures from its compid-1 frames seen before it was known a robot (call it
+        before counting the heartbeat that makes it one: robot_frame counts that)."""
         rl = self.robots[sysid] = RobotLink()
         for (link, sid, comp), s in self.streams.items():
             if sid == sysid and comp == 1:
@@ -91,7 +92,6 @@ class LinkHealth:
                 rl.lost += s.lost
                 rl.disorder += s.disorder
                 rl.last_link = link
-        rl.received -= 1  # the heartbeat that made it a robot: robot_frame counts it next
         return rl
 
     @staticmethod

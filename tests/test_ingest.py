@@ -222,6 +222,17 @@ def test_sequence_gaps_are_loss():
     assert link.received == 90 and link.lost == 10 and link.loss_pct == pytest.approx(10.0)
 
 
+def test_loss_before_the_first_heartbeat_is_counted_once():
+    v = SimVehicle(1)
+    ing = Ingest()
+    ing.feed(chunk(0, v.attitude(1000, 0.0)))  # heard before it is known a robot
+    for _ in range(4):
+        v.attitude(1100, 0.0)  # lost on the way
+    ing.feed(chunk(0.1, v.heartbeat()))  # the gap is seen on the frame that makes it a robot
+    link = ing.robots[1].link
+    assert (link.received, link.lost) == (2, 4)
+
+
 def test_two_vehicles_claiming_one_sysid_are_a_conflict_then_resolved():
     a = SimVehicle(3, boot_unix_s=START_UNIX_S - 600)  # booted 10 min ago
     b = SimVehicle(3, boot_unix_s=START_UNIX_S - 20)  # and another one, 20 s ago
