@@ -41,6 +41,8 @@ def test_shapes_ranges_and_learning(method, data):
     assert pred.shape == lvl.shape == unc.shape == (500,)
     assert np.all(np.abs(pred) <= 1) and set(np.unique(lvl)) <= set(LEVELS) and np.all(unc >= 0)
     assert (unc.max() == 0) == (m.config.ensemble == 1)
+    both = m.predict_with_uncertainty(test)
+    assert np.array_equal(both[0], pred) and np.array_equal(both[1], unc)
     assert np.mean(lvl == op.bayes_level(test)) > 0.75  # a near-noiseless rater is learnt well
 
 

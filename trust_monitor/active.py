@@ -31,7 +31,7 @@ import numpy as np
 from scipy.stats import qmc
 
 from trust_monitor.features import feature_box
-from trust_monitor.levels import BOUNDARIES, LEVELS
+from trust_monitor.levels import BOUNDARIES, LEVELS, boundary_distance
 from trust_monitor.model import STLModel
 
 STRATEGIES = ("paper", "kcenter")
@@ -60,11 +60,12 @@ def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: 
     n = min(int(n), len(candidates))
     if n <= 0:
         return np.zeros(0, dtype=int)
-    trust = model.predict(candidates)
     if strategy == "paper":
+        trust = model.predict(candidates)
         confidence = np.abs(trust[:, None] - _TARGETS[targets]).min(axis=1)  # (C,) small = unsure
         return _greedy_paper(confidence, candidates, labelled, n, lam)
-    unsure = np.abs(trust[:, None] - BOUNDARIES).min(axis=1) - model.uncertainty(candidates)
+    trust, spread = model.predict_with_uncertainty(candidates)
+    unsure = boundary_distance(trust) - spread
     kept = np.argsort(unsure, kind="stable")[: max(n, int(np.ceil(keep * len(candidates))))]
     low, high = feature_box(model.features)
     return kept[_greedy_kcenter(_to_box_unit(candidates[kept], low, high), _to_box_unit(labelled, low, high), n)]

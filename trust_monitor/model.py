@@ -246,6 +246,12 @@ class STLModel:
         """psi (N, F) -> (N,) spread (std) of the ensemble members; 0 for a single network."""
         return self._members(psi, feature_names).std(axis=0)
 
+    def predict_with_uncertainty(self, psi, *, feature_names: Sequence[str] | None = None
+                                 ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` and :meth:`uncertainty` from one pass of the members: ((N,), (N,))."""
+        members = self._members(psi, feature_names)
+        return members.mean(axis=0), members.std(axis=0)
+
     def prefer_probability(self, psi_p, psi_q, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """(M, F), (M, F) -> (M,) the model's P(p preferred over q) = σ(β (f_p − f_q)), member mean."""
         fp, fq = self._members(psi_p, feature_names), self._members(psi_q, feature_names)
