@@ -368,6 +368,11 @@ class FileLink(Link):
         self.send_failures += 1  # a recording cannot be commanded
         return False
 
+    def close(self) -> None:
+        if self._chunks is not None:  # a reader stopped before the end: its file is still open
+            self._chunks.close()
+            self._chunks = None
+
 
 # ---------------------------------------------------------------- opening and grouping
 

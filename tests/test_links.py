@@ -151,6 +151,29 @@ def test_recording_as_a_source(tlog_dir):
     assert ing.stats.frames == 23_894 and 1 in ing.robots
 
 
+@pytest.mark.parametrize("suffix", [".tlog", ".mcap"])
+def test_closing_a_recording_read_in_part_closes_its_file(tmp_path, suffix):
+    from bridge.bench_ingest import team_stream
+    from bridge.mcap_log import Recorder
+    from bridge.tlog import write_chunks
+
+    path, chunks = tmp_path / f"team{suffix}", list(team_stream(2, 60.0))
+    if suffix == ".tlog":
+        write_chunks(chunks, path)
+    else:
+        with Recorder(path) as rec:
+            for c in chunks:
+                rec.write_raw(c)
+
+    def open_files() -> int:
+        return sum(os.path.realpath(f"/proc/self/fd/{fd}") == str(path) for fd in os.listdir("/proc/self/fd"))
+
+    link = open_link(str(path))
+    assert len(link.read()) > 0 and not link.exhausted and open_files() > 0
+    link.close()
+    assert open_files() == 0 and link.exhausted and link.read() == []
+
+
 @pytest.mark.parametrize("url, why", [
     ("udpin:localhost", "HOST:PORT"),
     ("udpin:127.0.0.1:99999", "HOST:PORT"),
