@@ -84,5 +84,8 @@ def test_bad_options_are_refused(fitted):
         rank_candidates(m, psi, psi, 3, strategy="paper", targets="middle")
     with pytest.raises(ValueError, match="keep"):
         rank_candidates(m, psi, psi, 3, keep=0.0)
+    with pytest.raises(ValueError, match="labelled must have shape"):
+        rank_candidates(m, psi, psi[:30, :2], 3)  # 30 rows of 2 would reshape into 20 of 3 unnoticed
+    assert len(rank_candidates(m, psi, [], 3)) == 3
     with pytest.raises(ValueError, match="low < high"):
         propose_queries(m, psi, HIGH, LOW, 3)

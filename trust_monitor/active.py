@@ -56,7 +56,11 @@ def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: 
         raise ValueError(f"keep must be in (0, 1], got {keep!r}")
     candidates = np.asarray(candidates, dtype=float)
     width = len(model.features)
-    labelled = np.asarray(labelled, dtype=float).reshape(-1, width)
+    labelled = np.asarray(labelled, dtype=float)
+    if labelled.size == 0:
+        labelled = labelled.reshape(0, width)  # [] and (0, F) alike: nothing labelled yet
+    elif labelled.ndim != 2 or labelled.shape[1] != width:
+        raise ValueError(f"labelled must have shape (N, {width}) like the model's features, got {labelled.shape}")
     n = min(int(n), len(candidates))
     if n <= 0:
         return np.zeros(0, dtype=int)
