@@ -1,11 +1,13 @@
 """Feedback store: round trip into training arrays, append-only, and survival of a killed writer."""
 from __future__ import annotations
 
+import os
 import signal
 import sqlite3
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -70,8 +72,15 @@ def test_store_is_append_only(tmp_path):
 def test_not_a_store_is_a_clear_error(tmp_path):
     path = tmp_path / "junk.sqlite"
     path.write_bytes(b"this is not sqlite" * 100)
-    with pytest.raises(ValueError, match="not a usable feedback store"):
+    with pytest.raises(ValueError, match="not a usable feedback store") as refused:
         FeedbackStore(path)
+    # the refused file is closed at once, not when the error (which holds the frame) is dropped
+    assert refused.value is not None and os.path.realpath(path) not in _open_files()
+
+
+def _open_files() -> set[str]:
+    fds = Path("/proc/self/fd")
+    return {os.path.realpath(fd) for fd in fds.iterdir()} if fds.is_dir() else set()
 
 
 WRITER = textwrap.dedent("""

@@ -100,13 +100,17 @@ class FeedbackStore:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        db = None
         try:
-            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.executescript(_SCHEMA)
+            db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=FULL")
+            db.executescript(_SCHEMA)
         except sqlite3.DatabaseError as err:
+            if db is not None:
+                db.close()  # a refused file must not stay open behind the error
             raise ValueError(f"{self.path} is not a usable feedback store: {err}") from None
+        self._db = db
         self._lock = threading.Lock()
 
     def append(self, record: Rating | Preference) -> int:
