@@ -256,9 +256,7 @@ class Vehicle:
         if mode is FlightMode.RTL:
             return self._rtl_reference()
         if mode is FlightMode.LAND:
-            height = self.home[2] - self.d
-            return (self.hold_ref[0], self.hold_ref[1], self.home[2] + 1.0), zero, vmax, (
-                p["MPC_LAND_SPEED"] if height < LAND_SLOW_BELOW else vdown)
+            return (self.hold_ref[0], self.hold_ref[1], self.home[2] + 1.0), zero, vmax, self._landing_descent()
         return self.hold_ref, zero, p["MPC_XY_CRUISE"], vdown  # HOLD, POSCTL
 
     def _mission_reference(self, dt: float, t: float) -> tuple[Vec3, Vec3]:
@@ -318,9 +316,12 @@ class Vehicle:
                 self.rtl_phase = "descend"
                 self.notify("RTL: landing at home")
             return (self.home[0], self.home[1], return_d), zero, p["MPC_XY_CRUISE"], p["MPC_Z_VEL_MAX_DN"]
-        height = self.home[2] - self.d
-        vdown = p["MPC_LAND_SPEED"] if height < LAND_SLOW_BELOW else p["MPC_Z_VEL_MAX_DN"]
-        return (self.home[0], self.home[1], self.home[2] + 1.0), zero, p["MPC_XY_CRUISE"], vdown
+        return (self.home[0], self.home[1], self.home[2] + 1.0), zero, p["MPC_XY_CRUISE"], self._landing_descent()
+
+    def _landing_descent(self) -> float:
+        """Descent rate limit while landing: MPC_LAND_SPEED for the last LAND_SLOW_BELOW metres."""
+        p = self.params
+        return p["MPC_LAND_SPEED"] if self.home[2] - self.d < LAND_SLOW_BELOW else p["MPC_Z_VEL_MAX_DN"]
 
     def _fly(self, dt: float, ref: Vec3, ff: Vec3, vmax: float, vdown: float) -> None:
         p = self.params
@@ -366,8 +367,7 @@ class Vehicle:
 
     def _yaw(self, dt: float, t: float) -> None:
         if not self.landed and self.mode is FlightMode.MISSION:
-            course = getattr(self, "course", self.base_yaw)
-            err = (course - self.base_yaw + math.pi) % (2 * math.pi) - math.pi
+            err = (self.course - self.base_yaw + math.pi) % (2 * math.pi) - math.pi
             limit = math.radians(self.params["MPC_YAWRAUTO_MAX"]) * dt
             self.base_yaw += min(max(err, -limit), limit)
         jitter = self.params["TM_HDG_JIT"]
