@@ -174,6 +174,16 @@ def test_record_from_a_file_link_and_a_bad_duration(vtol_mcap, tmp_path):
     assert out.returncode == 0, out.stderr
     assert [(c.data, c.tx) for c in McapRawReader(out_path)] == [(c.data, c.tx) for c in McapRawReader(vtol_mcap)]
     assert tm("record", "--duration", "-3").returncode == 2
+    for bad in (("--duration", "nan"), ("--speedup", "nan"), ("--speedup", "inf")):
+        out = tm("record", *bad)
+        assert out.returncode == 2 and out.stderr.startswith("error:") and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("option, value", [("--window", "nan"), ("--hop", "nan"), ("--window", "inf"),
+                                           ("--hop", "0")])
+def test_inspect_refuses_a_window_that_is_no_length(vtol_mcap, option, value):
+    out = tm("inspect", vtol_mcap, option, value)
+    assert out.returncode == 2 and out.stderr.startswith("error:") and "Traceback" not in out.stderr
 
 
 def sitl_children(api_port: int) -> list[int]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -110,8 +111,8 @@ def render(report: dict) -> str:
 
 @command
 def run(args: argparse.Namespace) -> int:
-    if args.window <= 0 or args.hop <= 0:
-        raise UsageError("--window and --hop must be positive")
+    if not (0 < args.window < math.inf and 0 < args.hop < math.inf):  # NaN fails too
+        raise UsageError("--window and --hop must be positive and finite")
     if not args.verbose:
         logging.getLogger("bridge.ingest").setLevel(logging.ERROR)
     report = summarise(args.log, IngestConfig(window_s=args.window, hop_s=args.hop))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import math
 import signal
 import subprocess
 import sys
@@ -187,9 +188,9 @@ def _status(elapsed: float, summary: RecordSummary, ingest: Ingest) -> None:
 
 @command
 def run(args: argparse.Namespace) -> int:
-    if args.duration is not None and args.duration <= 0:
+    if args.duration is not None and not args.duration > 0:  # NaN is not
         raise UsageError("--duration must be positive")
-    if not args.connect and (args.vehicles < 1 or args.speedup <= 0):
+    if not args.connect and (args.vehicles < 1 or not 0 < args.speedup < math.inf):
         raise UsageError("--vehicles must be at least 1 and --speedup positive")
     out = args.out or default_log_path()
     if args.out is not None and args.out.exists():
