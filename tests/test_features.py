@@ -104,6 +104,7 @@ def test_window_and_team_features():
 def test_registry_add_feature_and_box():
     low, high = F.feature_box()
     assert low.tolist() == [0.0, 0.0, 0.0] and high.tolist() == [12.0, 15.0, 1.0]
+    assert F.to_box_unit(np.stack([low, (low + high) / 2, high])).tolist() == [[-1] * 3, [0] * 3, [1] * 3]
     spec = F.FeatureSpec("altitude_mean_test", "m", lambda w: float(-w.pos_ned[:, 2].mean()), F.mean, 0, 120)
     F.register_feature(spec)
     try:

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import qmc
 
-from trust_monitor.features import feature_box
+from trust_monitor.features import to_box_unit
 from trust_monitor.levels import BOUNDARIES, LEVELS, boundary_distance
 from trust_monitor.model import STLModel
 
@@ -71,8 +71,9 @@ def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: 
     trust, spread = model.predict_with_uncertainty(candidates)
     unsure = boundary_distance(trust) - spread
     kept = np.argsort(unsure, kind="stable")[: max(n, int(np.ceil(keep * len(candidates))))]
-    low, high = feature_box(model.features)
-    return kept[_greedy_kcenter(_to_box_unit(candidates[kept], low, high), _to_box_unit(labelled, low, high), n)]
+    # distances on ψ scaled to the box, so that no unit dominates
+    points, labelled = to_box_unit(candidates[kept], model.features), to_box_unit(labelled, model.features)
+    return kept[_greedy_kcenter(points, labelled, n)]
 
 
 def propose_queries(model: STLModel, existing_psi, low, high, n: int, seed: int = 0, *,
@@ -102,11 +103,6 @@ def _greedy_paper(confidence: np.ndarray, candidates: np.ndarray, labelled: np.n
         picked.append(int(np.argmin(score)))
         similarity = np.maximum(similarity, unit @ unit[picked[-1]])
     return np.array(picked)
-
-
-def _to_box_unit(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """(N, F) ψ -> (N, F) in [-1, 1] over the feasible box, so no unit dominates a distance."""
-    return 2 * (x - low) / (high - low) - 1
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:

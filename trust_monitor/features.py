@@ -141,6 +141,12 @@ def feature_box(names: Sequence[str] = DEFAULT_FEATURES) -> tuple[np.ndarray, np
     return np.array([f.low for f in s]), np.array([f.high for f in s])
 
 
+def to_box_unit(psi: np.ndarray, names: Sequence[str] = DEFAULT_FEATURES) -> np.ndarray:
+    """ψ (N, F) in the order of ``names`` -> (N, F) with the feasible box mapped to [-1, 1]."""
+    low, high = feature_box(names)
+    return 2 * (np.asarray(psi, dtype=float) - low) / (high - low) - 1
+
+
 # ---------------------------------------------------------------- windows -> ψ
 
 def window_features(window: Window, names: Sequence[str] = DEFAULT_FEATURES) -> np.ndarray:

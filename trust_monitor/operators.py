@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import norm
 
-from trust_monitor.features import DEFAULT_FEATURES, feature_box
+from trust_monitor.features import to_box_unit
 from trust_monitor.levels import BOUNDARIES, LEVELS
 
 
@@ -41,8 +41,7 @@ class SimulatedOperator:
 
     def utility(self, psi: np.ndarray) -> np.ndarray:
         """psi (N, 3) in the default feature order -> (N,) latent trust in [-1, 1]."""
-        low, high = feature_box(DEFAULT_FEATURES)
-        z = 2 * (np.asarray(psi, dtype=float) - low) / (high - low) - 1
+        z = to_box_unit(psi)
         w = self.weights
         speed = w[0] * (1 - 2 * z[:, 0] ** 2) if self.shape == "inverted_u" else -w[0] * z[:, 0]
         return np.tanh(speed - w[1] * z[:, 1] - w[2] * z[:, 2] + self.bias)
