@@ -100,6 +100,7 @@ class IngestStats:
     windows: int = 0
     windows_skipped: int = 0
     samples_out_of_order: int = 0
+    samples_overflow: int = 0  # dropped by a robot's ring cap while windows could not be cut
 
     @property
     def parse(self) -> ParseCounts:
@@ -180,6 +181,7 @@ class Ingest:
         w = self.windower
         s = self._stats
         s.windows, s.windows_skipped, s.samples_out_of_order = w.emitted, w.skipped, w.out_of_order
+        s.samples_overflow = w.overflow
         s.pending_dropped = sum(c.dropped_pending for c in self._clocks.values())
         return s
 

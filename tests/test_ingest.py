@@ -1,6 +1,7 @@
 """The ingest pipeline end to end: the fake SITL over real UDP, replays, real logs, bad input."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -231,6 +232,23 @@ def test_loss_before_the_first_heartbeat_is_counted_once():
     ing.feed(chunk(0.1, v.heartbeat()))  # the gap is seen on the frame that makes it a robot
     link = ing.robots[1].link
     assert (link.received, link.lost) == (2, 4)
+
+
+def test_samples_pushed_out_of_a_full_ring_are_counted():
+    a, b = SimVehicle(1), SimVehicle(2)
+    ing = Ingest()
+    ing.windower.config = dataclasses.replace(ing.windower.config, max_samples=256)
+    for v in (a, b):
+        ing.feed(chunk(0, v.heartbeat()))
+        ing.feed(chunk(0, v.system_time(1000)))
+    ing.feed(chunk(0, b.position(1000, (0, 0, 0), (0, 0, 0), 0.0)))
+    for k in range(2000):  # 20 s at 100 Hz; robot 2 is heard but has no newer position: it holds the team
+        ing.feed(chunk(k / 100, a.position(1000 + 10 * k, (0, 0, 0), (0, 0, 0), 0.0)))
+        if k % 50 == 0:
+            ing.feed(chunk(k / 100, b.heartbeat()))
+    assert ing.stats.windows == 0 and len(ing.windower.tracks[1]) <= 256
+    assert ing.stats.samples_overflow == 2000 - len(ing.windower.tracks[1])
+    assert ing.stats.to_json()["samples_overflow"] == ing.stats.samples_overflow
 
 
 def test_two_vehicles_claiming_one_sysid_are_a_conflict_then_resolved():
