@@ -65,7 +65,9 @@ class Dispatcher:
         """Replies to one message; auth says how it was signed (sitl_fake.signing SIGNED/UNSIGNED/BAD)."""
         kind = msg.get_type()
         handler = self.handlers.get(kind)
-        if handler is None or msg.get_srcSystem() == self.v.sysid:
+        # writes without a handler (mission items, position targets) still go through the checks, so
+        # with a key an unsigned or forged one is counted like any other refused write
+        if (handler is None and kind not in NEEDS_SIGNATURE) or msg.get_srcSystem() == self.v.sysid:
             return []
         target = getattr(msg, "target_system", 0)
         component = getattr(msg, "target_component", 0)
@@ -78,7 +80,7 @@ class Dispatcher:
             else:
                 self.counters.unsigned_rejected += 1
             return []
-        return handler(msg, t)
+        return handler(msg, t) if handler is not None else []
 
     def _record(self, t: float, event: str, **fields) -> None:
         self.truth.write({"event": event, "t": round(t, 3), "time_unix_usec": self.telemetry.unix_usec(t),

@@ -30,10 +30,13 @@ def test_signing_refuses_unsigned_and_forged_writes_and_accepts_signed_ones():
             assert unsigned.command(sitl, 1, ARM, 1, timeout=1.0) is None
             assert forger.command(sitl, 1, ARM, 1, timeout=1.0) is None
             unsigned.send(mavlink.MAVLink_param_set_message(1, 1, b"TM_CRUISE_SPD", 9.0, mavlink.MAV_PARAM_TYPE_REAL32), port)
+            # a write this vehicle has no handler for is refused and counted the same way
+            unsigned.send(mavlink.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0, 10, 0, -5, 0, 0, 0, 0, 0, 0, 0, 0), port)
             sitl.wait_until(sitl.sim_time + 2.0)
             assert not sitl.vehicle(1).armed
             c = sitl.counters
-            assert (c.unsigned_rejected, c.bad_signature_rejected) == (2, 1)
+            assert (c.unsigned_rejected, c.bad_signature_rejected) == (3, 1)
 
             # reading is allowed unsigned (MAVSDK cannot sign, but may watch)
             unsigned.send(mavlink.MAVLink_param_request_read_message(1, 1, b"TM_CRUISE_SPD", -1), port)
