@@ -2,8 +2,8 @@
 
 Record kinds (field "event"): "start" (the scenario, slots, boot offsets, clock epoch), "fault_onset"
 and "fault_end" (the injected fault), "param_set" (a behaviour or limit changed at run time),
-"command" (a command that changed the vehicle: arm, mode, speed), "target" (a patrolling team
-planned its next target), "stop". Every record carries
+"command" (arm, disarm, takeoff, a mode change, and its result; DO_CHANGE_SPEED is a "param_set" of
+TM_CRUISE_SPD), "target" (a patrolling team planned its next target), "stop". Every record carries
 "t" (simulated seconds since start) and "time_unix_usec" (the simulated clock that SYSTEM_TIME
 reports); records about one vehicle also carry "sysid" and its "time_boot_ms".
 """
