@@ -353,9 +353,7 @@ class Ingest:
         within `duplicate_window_s`, or one conclusive sign, make it a conflict."""
         ev = self._evidence[sysid]
         ev.append(now)
-        horizon = now - int(self.config.duplicate_window_s * 1e9)
-        while ev and ev[0] < horizon:
-            ev.popleft()
+        self._forget_evidence(ev, now)
         robot = self.robots[sysid]
         if not robot.conflict and (conclusive or len(ev) >= self.config.duplicate_evidence):
             robot.conflict = True
@@ -369,9 +367,7 @@ class Ingest:
 
     def _update_conflict(self, sysid: int) -> None:
         ev = self._evidence[sysid]
-        horizon = self._now_ns - int(self.config.duplicate_window_s * 1e9)
-        while ev and ev[0] < horizon:
-            ev.popleft()
+        self._forget_evidence(ev, self._now_ns)
         if not ev:
             robot = self.robots[sysid]
             robot.conflict = False
@@ -380,6 +376,12 @@ class Ingest:
             log.warning("uav%d: no sign of a second vehicle for %.0f s; windows resume",
                         sysid, self.config.duplicate_window_s)
             self._robot_event(sysid, "resolved")
+
+    def _forget_evidence(self, ev: deque, now: int) -> None:
+        """Drop evidence older than `duplicate_window_s` before `now`."""
+        horizon = now - int(self.config.duplicate_window_s * 1e9)
+        while ev and ev[0] < horizon:
+            ev.popleft()
 
     # ---------------------------------------------------------------- windows and listeners
 
