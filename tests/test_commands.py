@@ -107,6 +107,11 @@ def test_export_tlog_refuses_to_overwrite_and_reports_bad_input(vtol_mcap, tmp_p
     target.write_bytes(b"keep me")
     out = tm("export-tlog", vtol_mcap, target)
     assert out.returncode == 2 and "exists" in out.stderr and target.read_bytes() == b"keep me"
+    size = vtol_mcap.stat().st_size
+    for force in ((), ("--force",)):
+        out = tm("export-tlog", vtol_mcap, vtol_mcap, *force)
+        assert out.returncode == 2 and "must not be the input file" in out.stderr
+    assert vtol_mcap.stat().st_size == size
     out = tm("export-tlog", tlog_dir / "arduplane_sitl_vtol.tlog", tmp_path / "y.tlog")
     assert out.returncode == 1 and out.stderr.strip().count("\n") == 0 and "not an MCAP file" in out.stderr
     assert not (tmp_path / "y.tlog").exists()

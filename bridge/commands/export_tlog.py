@@ -25,10 +25,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 @command
 def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and args.out.resolve() == args.log.resolve():  # --force would not help
+        raise UsageError("OUT.tlog must not be the input file")
     if args.out.exists() and not args.force:
         raise UsageError(f"{args.out} exists (use --force to overwrite)")
-    if args.out.exists() and args.out.resolve() == args.log.resolve():
-        raise UsageError("OUT.tlog must not be the input file")
     reader = McapRawReader(args.log)
     with TlogWriter(args.out) as writer:
         for chunk in reader:
