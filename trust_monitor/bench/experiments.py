@@ -13,6 +13,7 @@ the same data and model seed, so arms and settings compare paired.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -141,11 +142,21 @@ def run(spec: RunSpec) -> dict:
     def record(experiment, arm, setting, scores):
         metrics.update({(experiment, arm.name, setting, k): v for k, v in scores.items()})
 
+    fitted: dict[tuple, STLModel] = {}
+
+    def random_model(arm: Arm, n: int) -> STLModel:
+        """The arm's model on the first n random ratings. Same seed and data give the same model, so
+        experiments 1, 2 and the curves share one fit (treat it as read-only)."""
+        key = (arm.method, tuple(sorted(arm.options.items())), n)
+        if key not in fitted:
+            fitted[key] = arm.model(model_seed).fit_levels(raw[:n], raw_levels[:n])
+        return fitted[key]
+
     # Experiment 1 and 3: one batch of 20 queries from the 40-rating model
     for arm in EXP1_ARMS:
-        m40 = arm.model(model_seed).fit_levels(raw[:40], raw_levels[:40])
+        m40 = random_model(arm, 40)
         record("exp1", arm, "40 random", score_levels(m40, test))
-        record("exp1", arm, "60 random", score_levels(arm.model(model_seed).fit_levels(raw[:60], raw_levels[:60]), test))
+        record("exp1", arm, "60 random", score_levels(random_model(arm, 60), test))
         queries = propose_queries(m40, raw[:40], low, high, 20, seed=model_seed, strategy=arm.strategy,
                                   **arm.strategy_options)
         psi = np.vstack([raw[:40], queries])
@@ -161,7 +172,7 @@ def run(spec: RunSpec) -> dict:
 
     # Experiment 2: the 60-rating model, then task b on 40 pairs
     for arm in EXP2_ARMS:
-        m = arm.model(model_seed).fit_levels(raw[:60], raw_levels[:60])
+        m = copy.deepcopy(random_model(arm, 60))  # task b below trains it on
         record("exp2", arm, "60 ratings", {**score_levels(m, test), **score_preferences(m, test)})
         m.fit_preferences(pair_p, pair_q, pair_prefer)
         record("exp2", arm, "60 ratings + 40 pairs", {**score_levels(m, test), **score_preferences(m, test)})
@@ -170,10 +181,9 @@ def run(spec: RunSpec) -> dict:
     for arm in CURVE_ARMS:
         start = spec.curve_sizes[0]
         psi, levels = raw[:start], raw_levels[:start]
-        active = arm.model(model_seed).fit_levels(psi, levels)
+        active = random_model(arm, start)
         for size in spec.curve_sizes:
-            random_model = arm.model(model_seed).fit_levels(raw[:size], raw_levels[:size])
-            record("curve", arm, f"random {size}", score_levels(random_model, test))
+            record("curve", arm, f"random {size}", score_levels(random_model(arm, size), test))
             if size > len(psi):
                 q = propose_queries(active, psi, low, high, size - len(psi), seed=model_seed + size,
                                     strategy=arm.strategy, **arm.strategy_options)
