@@ -83,3 +83,6 @@ class SitlConfig:
             raise ValueError("signing needs MAVLink2; drop --mavlink1 or --signing-key")
         self.key()
         self.fault_specs()
+        for sysid in self.scenario.vehicle_params:
+            if not 1 <= sysid <= self.vehicles:  # as for faults: a typo must not be silently ignored
+                raise ValueError(f"vehicle_params are for system {sysid}, but there are {self.vehicles} vehicles")

@@ -143,6 +143,8 @@ def test_scenarios_validate_with_clear_messages():
                          ({"vehicle_params": [1]}, "bad scenario")):
         with pytest.raises(ScenarioError, match=message):
             Scenario.from_json(bad)
+    with pytest.raises(ValueError, match="system 9, but there are 6 vehicles"):
+        FakeSitl(SitlConfig(scenario=Scenario.from_json({"vehicle_params": {"9": {"TM_FORM_ERR": 3}}})))
     with pytest.raises(ValueError, match="2 slots for 3 vehicles"):
         FakeSitl(SitlConfig(vehicles=3, scenario=Scenario(slots=((0, 0, 0), (5, 0, 0)))))
     slots = Scenario(slots=((0, 0), (10, 0), (0, 10))).formation(3)
