@@ -107,7 +107,15 @@ def test_save_load_round_trip(tmp_path, data):
     assert np.array_equal(back.predict(test), m.predict(test))
     assert np.array_equal(back.uncertainty(test), m.uncertainty(test))
     assert back.version == m.version != "unfitted"
-    back.fit_preferences(psi[:5], psi[5:10], np.ones(5, bool))  # the loaded model trains on (joint too)
+    # the loaded model trains on exactly as the original would, joint training (which needs the
+    # stored ratings) too
+    joint = STLModel("improved", seed=6, preferences="joint", **FAST).fit_levels(psi[:20], levels[:20])
+    joint.save(tmp_path / "joint.pt")
+    more = (psi[:5], psi[5:10], np.ones(5, bool))
+    for original, loaded in ((m, back), (joint, STLModel.load(tmp_path / "joint.pt"))):
+        original.fit_preferences(*more)
+        loaded.fit_preferences(*more)
+        assert np.array_equal(loaded.predict(test), original.predict(test))
     (tmp_path / "bad.pt").write_bytes(b"not a model")
     with pytest.raises(ValueError, match="cannot read an STL model"):
         STLModel.load(tmp_path / "bad.pt")
