@@ -45,11 +45,15 @@ class Route:
         stop) and that could have been reached since the last one, accelerating at `accel`."""
         k = min(bisect.bisect_right(self.cum, s), len(self.cum) - 1)
         d_next, d_prev = self.cum[k] - s, s - self.cum[k - 1] if k > 0 else s
-        stops = self.stops
-        v_next = 0.0 if (k == len(self.cum) - 1 or self.cum[k] in stops) else corner_speed
-        v_prev = 0.0 if (k == 0 or self.cum[k - 1] == 0.0 or self.cum[k - 1] in stops) else corner_speed
+        v_next = 0.0 if (k == len(self.cum) - 1 or self._is_stop(self.cum[k])) else corner_speed
+        v_prev = 0.0 if (k == 0 or self.cum[k - 1] == 0.0 or self._is_stop(self.cum[k - 1])) else corner_speed
         return min(math.sqrt(v_next * v_next + 2 * accel * max(d_next, 0.0)),
                    math.sqrt(v_prev * v_prev + 2 * accel * max(d_prev, 0.0)))
+
+    def _is_stop(self, d: float) -> bool:
+        """Whether the waypoint at distance d is a stop (bisect: a patrol's stops grow without end)."""
+        k = bisect.bisect_left(self.stops, d)
+        return k < len(self.stops) and self.stops[k] == d
 
     def next_stop(self, s: float) -> float | None:
         """The first stop at or beyond distance s, if any."""
