@@ -99,7 +99,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     wire.add_argument("--host", default="127.0.0.1", help="address the streams are sent to (default 127.0.0.1)")
     wire.add_argument("--gcs-port", type=_port, default=14550, help="all vehicles' GCS streams go here (default 14550)")
     wire.add_argument("--no-gcs-stream", action="store_true", help="send only the API streams")
-    wire.add_argument("--api-port", type=_port, default=14540, help="vehicle i's API stream goes to this + min(i, 9) (default 14540)")
+    wire.add_argument("--api-port", type=_port, default=14540, help="vehicle i's API stream goes to this + min(i, --api-ports - 1) (default 14540)")
     wire.add_argument("--api-ports", type=int, default=10, metavar="K",
                       help="distinct API destination ports (default 10 as PX4; 1 = every vehicle to --api-port)")
     wire.add_argument("--no-api-stream", action="store_true", help="send only the GCS streams")
