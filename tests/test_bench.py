@@ -1,6 +1,8 @@
 """The reproduction benchmark: a small checked experiment, statistics, and the CLI end to end."""
 from __future__ import annotations
 
+import errno
+import os
 import re
 import subprocess
 import sys
@@ -85,3 +87,19 @@ def test_unwritable_out_is_a_runtime_error(tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.strip().startswith("bench: cannot create the results folder") and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_failed_results_write_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    from trust_monitor.bench import experiments, report, timing
+
+    def disk_full(results, out):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    # the runs and timings are stubbed: only the writing at the end is under test
+    monkeypatch.setattr(experiments, "run", lambda spec: {"metrics": {}, "ceilings": {}})
+    monkeypatch.setattr(timing, "measure", lambda repeats, seed=0: [])
+    monkeypatch.setattr(report, "write", disk_full)
+    out = tmp_path / "bench"
+    assert main(["bench", "--quick", "--runs", "1", "--jobs", "1", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == f"bench: cannot write the results to {out}: No space left on device"

@@ -86,7 +86,11 @@ def run(args: argparse.Namespace) -> int:
         f"load average {load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end "
         f"(the machine is shared, so times are noisy).",
     ]
-    files = report.write(report.Results.gather(outs, description, timings), out)
+    try:
+        files = report.write(report.Results.gather(outs, description, timings), out)
+    except OSError as err:  # disk full, or the folder changed under the run
+        print(f"bench: cannot write the results to {out}: {err.strerror or err}", file=sys.stderr)
+        return 1
     print(f"bench: {runs} runs in {wall:.0f} s; wrote {', '.join(str(f) for f in files)}")
     return 0
 
