@@ -13,6 +13,7 @@ import logging
 import math
 import random
 import selectors
+import socket
 import threading
 import time
 
@@ -101,14 +102,18 @@ class FakeSitl:
     def _open(self) -> None:
         cfg = self.config
         host = cfg.resolved_bind_host()
+        try:  # once: sendto with a host name looks it up again for every datagram
+            dest_host = socket.gethostbyname(cfg.host)
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot resolve host {cfg.host}: {exc.strerror}") from None
         self._selector = selectors.DefaultSelector()
         try:
             self.truth.open()
             for i, unit in enumerate(self.units):
                 gcs = Endpoint("gcs", open_udp(host, cfg.bind_gcs + i if cfg.bind_gcs else 0),
-                               (cfg.host, cfg.gcs_port) if cfg.gcs_port else None)
+                               (dest_host, cfg.gcs_port) if cfg.gcs_port else None)
                 unit.endpoints.append(gcs)
-                api_dest = (cfg.host, cfg.api_port + min(i, cfg.api_ports - 1)) if cfg.api_port else None
+                api_dest = (dest_host, cfg.api_port + min(i, cfg.api_ports - 1)) if cfg.api_port else None
                 api = Endpoint("api", open_udp(host, cfg.bind_api + i if cfg.bind_api else 0), api_dest)
                 unit.endpoints.append(api)
                 for ep in (gcs, api):

@@ -349,3 +349,18 @@ def test_pause_resume_and_change_speed_of_the_team_task():
     beats = {m.custom_mode for tm, m in gcs.received if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2}
     assert {0x03040000, 0x04040000} <= beats  # HOLD and MISSION seen on the wire
     assert rejoined.mode.name == "MISSION" and abs(rejoined.route_progress - sitl.team.s) < 5.0
+
+
+def test_a_destination_by_name_that_talks_back_gets_each_frame_once():
+    """--host localhost: the configured destination and the same client heard as a peer are one address."""
+    with Gcs() as gcs:
+        cfg = SitlConfig(vehicles=1, speedup=10.0, host="localhost", gcs_port=gcs.port, api_port=None,
+                         bind_gcs=0, bind_api=0)
+        with FakeSitl(cfg) as sitl:
+            gcs.sitl = sitl
+            sitl.wait_until(1.0)
+            gcs.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), sitl.bound_ports[1]["gcs"])
+            since = sitl.sim_time + 0.5
+            sitl.wait_until(since + 3.0)
+    frames = [(m.get_type(), m.get_seq()) for m in gcs.messages(sysid=1, since=since)]
+    assert frames and len(frames) == len(set(frames))
