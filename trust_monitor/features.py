@@ -127,6 +127,24 @@ for _spec in (
 DEFAULT_FEATURES: tuple[str, ...] = ("avg_speed", "formation_error", "heading_variance")
 
 
+@dataclass(frozen=True)
+class FeatureSet:
+    """A named, versioned definition of what the features mean. A model stores the set it was trained
+    on, and scoring refuses windows of another set (a changed definition makes old labels wrong)."""
+
+    name: str
+    version: int
+    features: tuple[str, ...]
+
+    @property
+    def id(self) -> str:
+        return f"{self.name}/{self.version}"
+
+
+ROBOT_SET = FeatureSet("robot-relative", 1, DEFAULT_FEATURES)  # per-robot windows (the live unit)
+TEAM_SET = FeatureSet("team", 1, DEFAULT_FEATURES)  # the paper's team-level ψ (one per trajectory)
+
+
 def specs(names: Sequence[str]) -> list[FeatureSpec]:
     """The registered specs for ``names``; a clear error names any unknown feature."""
     unknown = [n for n in names if n not in REGISTRY]
