@@ -8,12 +8,20 @@ The parts, each in its own module, wired here and nowhere else:
               ─► VehicleClock (time_boot_ms → vehicle time, team time)
               ─► RobotState update (team NED frame)
               ─► position sample ─► Windower (rings → Window)
-    listeners: on_frame(chunk, frame), on_state(sysid, state), on_window(window), on_robot(sysid, event)
+    listeners: on_frame(chunk, frame), on_state(sysid, state), on_window(window),
+               on_hop(t_end, windows), on_robot(sysid, event)
 
 `feed` is deterministic given the chunks: everything runs on vehicle time, except what is defined on
-receive time (stale, the clock fallback), which uses the chunks' recorded `recv_ns`. So a replay of a
-recording gives the states and windows of the live run. Chunks the bridge sent (`tx`) are not
-telemetry and are skipped.
+receive time (the clock fallback, staleness while every link is silent), which uses the chunks'
+recorded `recv_ns`. So a replay of a recording gives the states and windows of the live run. Chunks
+the bridge sent (`tx`) are not telemetry and are skipped.
+
+A robot is **stale** when it has been silent for `stale_s` of team time (the other robots' clocks keep
+moving, so a lost link is seen as soon in a 10x simulation as at 1x), or for `stale_s` of receive time
+(the fallback when every link is silent). `on_hop` gets, after the windows of one hop were handed to
+`on_window`, all the windows that end at that hop (`t_end` on the team's hop grid), so a scorer can
+treat a hop as one batch. A listener hook that raises is isolated: counted in `stats.listener_errors`,
+logged once per listener, hook and kind of error, and ingestion and the other listeners go on.
 
 Robot events: "new", "stale", "back", and "conflict" / "resolved" when two vehicles appear to share a
 system id (a heartbeat that changes vehicle type or autopilot, or repeated reboots or sequence
@@ -43,7 +51,8 @@ _LOCAL_POSITION = MSG_IDS["LOCAL_POSITION_NED"]
 _ATTITUDE = MSG_IDS["ATTITUDE"]
 _TIMED = frozenset({_SYSTEM_TIME, _GLOBAL_POSITION, _LOCAL_POSITION, _ATTITUDE})  # carry time_boot_ms
 _CHECK_EVERY_NS = 100_000_000  # stale and conflict checks, receive time
-_HOOKS = ("on_frame", "on_state", "on_window", "on_robot")
+_HOOKS = ("on_frame", "on_state", "on_window", "on_hop", "on_robot")
+_TEAM_CHECK_EVERY_S = 0.1  # stale checks on team time
 
 
 @dataclass(frozen=True)
@@ -101,6 +110,8 @@ class IngestStats:
     windows_skipped: int = 0
     samples_out_of_order: int = 0
     samples_overflow: int = 0  # dropped by a robot's ring cap while windows could not be cut
+    hops: int = 0  # on_hop batches handed out
+    listener_errors: int = 0  # listener hooks that raised (isolated; see Ingest._failed)
 
     @property
     def parse(self) -> ParseCounts:
@@ -150,6 +161,10 @@ class Ingest:
         self._bound: list = []  # the listeners whose hooks are in _hooks
         self._now_ns = 0
         self._next_check_ns = 0
+        self.team_now_s = float("-inf")  # latest sample time of any robot, team time
+        self._heard_team_s: dict[int, float] = {}  # sysid -> team_now_s when it was last heard
+        self._next_team_check_s = float("-inf")
+        self._failed_once: set[tuple] = set()
         self._due = False
         self._warned: dict[str, int] = {}
 
@@ -226,9 +241,13 @@ class Ingest:
             self._other(sysid, f)
             if msg is not None:
                 for hook in self._hooks["on_frame"]:
-                    hook(chunk, f)
+                    try:
+                        hook(chunk, f)
+                    except Exception as err:  # a listener's bug must not stop ingestion
+                        self._failed(hook, err)
             return
         now = chunk.recv_ns
+        self._heard_team_s[sysid] = self.team_now_s
         if self.health.robot_frame(robot.link, chunk.link, lost, now):
             if not robot.conflict:
                 self._live.add(sysid)
@@ -265,9 +284,15 @@ class Ingest:
             self._sample(sysid, robot, clock, msg.time_boot_ms)
         if mid == _GLOBAL_POSITION or mid == _LOCAL_POSITION or mid == _ATTITUDE:
             for hook in self._hooks["on_state"]:
-                hook(sysid, robot)
+                try:
+                    hook(sysid, robot)
+                except Exception as err:
+                    self._failed(hook, err)
         for hook in self._hooks["on_frame"]:
-            hook(chunk, f)
+            try:
+                hook(chunk, f)
+            except Exception as err:
+                self._failed(hook, err)
 
     def _sample(self, sysid: int, robot: RobotState, clock: VehicleClock, t_ms: int) -> None:
         """The robot's position changed: one sample for its windows."""
@@ -289,6 +314,24 @@ class Ingest:
             if add(sysid, t, row):
                 self._due = True
             robot.team_time_s = t
+        if stamped and robot.team_time_s > self.team_now_s:
+            self.team_now_s = robot.team_time_s
+            self._heard_team_s[sysid] = self.team_now_s
+            if self.team_now_s >= self._next_team_check_s:
+                self._check_team_stale()
+
+    def _check_team_stale(self) -> None:
+        """Robots silent for `stale_s` of team time go stale (the receive-time rule is in tick)."""
+        self._next_team_check_s = self.team_now_s + _TEAM_CHECK_EVERY_S
+        horizon = self.team_now_s - self.config.stale_s
+        for sysid, heard in self._heard_team_s.items():
+            if heard < horizon and sysid in self._live:
+                link = self.robots[sysid].link
+                if not link.stale:
+                    link.stale = True
+                    self._live.discard(sysid)
+                    self._robot_event(sysid, "stale")
+                    self._due = True
 
     # ---------------------------------------------------------------- robots and other components
 
@@ -391,16 +434,45 @@ class Ingest:
         self._emit_windows(self.windower.advance(self._live, hold=hold))
 
     def _emit_windows(self, windows: list[Window]) -> None:
-        for w in windows:
+        """Hand out windows (in hop order, as the windower cuts them), then each hop's batch."""
+        start = 0
+        for i, w in enumerate(windows):
             self.robots[w.sysid].windows += 1
             for hook in self._hooks["on_window"]:
-                hook(w)
+                try:
+                    hook(w)
+                except Exception as err:
+                    self._failed(hook, err)
+            if i + 1 == len(windows) or windows[i + 1].t_end != w.t_end:
+                self._emit_hop(w.t_end, windows[start : i + 1])
+                start = i + 1
+
+    def _emit_hop(self, t_end: float, batch: list[Window]) -> None:
+        self._stats.hops += 1
+        for hook in self._hooks["on_hop"]:
+            try:
+                hook(t_end, batch)
+            except Exception as err:
+                self._failed(hook, err)
 
     def _robot_event(self, sysid: int, event: str) -> None:
         if event in ("stale", "back"):
             log.info("uav%d: %s", sysid, event)
         for hook in self._hooks["on_robot"]:
-            hook(sysid, event)
+            try:
+                hook(sysid, event)
+            except Exception as err:
+                self._failed(hook, err)
+
+    def _failed(self, hook, err: Exception) -> None:
+        """A listener hook raised: count it, log it once per (listener, hook, kind of error)."""
+        self._stats.listener_errors += 1
+        owner = getattr(hook, "__self__", hook)
+        key = (type(owner).__name__, getattr(hook, "__name__", "?"), type(err).__name__)
+        if key not in self._failed_once:
+            self._failed_once.add(key)
+            log.error("listener %s.%s raised %s: %s (isolated; ingestion goes on; counted in "
+                      "listener_errors, logged once)", key[0], key[1], key[2], err)
 
     def _bind_listeners(self) -> None:
         self._hooks = {h: [getattr(x, h) for x in self.listeners if callable(getattr(x, h, None))]

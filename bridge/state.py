@@ -144,6 +144,7 @@ class RobotState:
     battery_voltage: float = NAN  # V
     battery_current: float = NAN  # A
     battery_remaining: float = NAN  # 0..1
+    battery_charge_state: str | None = None  # BATTERY_STATUS charge_state: OK, LOW, CRITICAL, EMERGENCY...
     slot_ned: tuple[float, float, float] | None = None  # formation slot about the centroid
     status_text: str | None = None  # latest STATUSTEXT
     # time
@@ -175,7 +176,7 @@ class RobotState:
             "home_ned": None if self.home_ned is None else list(self.home_ned),
             "gps_fix": self.gps_fix, "satellites": self.satellites,
             "battery_voltage": self.battery_voltage, "battery_current": self.battery_current,
-            "battery_remaining": self.battery_remaining,
+            "battery_remaining": self.battery_remaining, "battery_charge_state": self.battery_charge_state,
             "slot_ned": None if self.slot_ned is None else list(self.slot_ned),
             "status_text": self.status_text,
             "time_boot_s": self.time_boot_s, "vehicle_time_s": self.vehicle_time_s,
@@ -276,6 +277,7 @@ def _battery_status(s: RobotState, m, frame: TeamFrame) -> int:
     s.battery_voltage = sum(cells) * 1e-3 if cells else NAN
     s.battery_current = NAN if m.current_battery == -1 else m.current_battery * 1e-2
     s.battery_remaining = NAN if m.battery_remaining < 0 else m.battery_remaining * 0.01
+    s.battery_charge_state = enum_name("MAV_BATTERY_CHARGE_STATE", m.charge_state) if m.charge_state else None
     return 0
 
 

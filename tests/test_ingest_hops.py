@@ -1,0 +1,94 @@
+"""Ingest's hop batches, listener isolation and staleness on team time (the scorer relies on all three)."""
+from __future__ import annotations
+
+import logging
+
+from bridge.bench_ingest import START_UNIX_S, team_stream
+from bridge.ingest import Ingest, IngestConfig
+
+NS = 1_000_000_000
+
+
+class Hops:
+    def __init__(self) -> None:
+        self.windows, self.hops, self.events = [], [], []
+
+    def on_window(self, w) -> None:
+        self.windows.append(w)
+
+    def on_hop(self, t_end, windows) -> None:
+        self.hops.append((t_end, [w.sysid for w in windows]))
+
+    def on_robot(self, sysid, event) -> None:
+        self.events.append((sysid, event))
+
+
+def test_each_hop_comes_once_with_all_its_windows_after_on_window():
+    ing, got = Ingest(), Hops()
+    ing.listeners.append(got)
+    for c in team_stream(vehicles=4, seconds=30.0):
+        ing.feed(c)
+    ends = [t for t, _ in got.hops]
+    assert len(ends) >= 15 and ends == sorted(set(ends))  # one batch per hop, in hop order
+    assert all(sysids == [1, 2, 3, 4] for _, sysids in got.hops)  # the whole team of the hop
+    assert sum(len(s) for _, s in got.hops) == len(got.windows) == ing.stats.windows
+    assert ing.stats.hops == len(got.hops)
+    assert all(b - a == 1.0 for a, b in zip(ends, ends[1:]))  # the 1 s hop grid
+
+
+class Broken:
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def on_window(self, w) -> None:
+        self.calls += 1
+        raise RuntimeError("a listener bug")
+
+    def on_hop(self, t_end, windows) -> None:
+        self.calls += 1
+        raise ValueError("another bug")
+
+    def on_frame(self, chunk, frame) -> None:
+        self.calls += 1
+        raise KeyError("frame bug")
+
+
+def test_a_raising_listener_is_counted_logged_once_and_the_others_go_on(caplog):
+    broken, after = Broken(), Hops()
+    ing = Ingest()
+    ing.listeners += [broken, after]
+    reference = Ingest()
+    ref = Hops()
+    reference.listeners.append(ref)
+    with caplog.at_level(logging.ERROR, logger="bridge.ingest"):
+        for c in team_stream(vehicles=3, seconds=20.0):
+            ing.feed(c)
+            reference.feed(c)
+    # the listener after the broken one sees exactly what it sees without it
+    assert [w.sysid for w in after.windows] == [w.sysid for w in ref.windows] and after.hops == ref.hops
+    assert [(w.t_end, w.sysid) for w in after.windows] == [(w.t_end, w.sysid) for w in ref.windows]
+    assert broken.calls > len(ref.windows) + len(ref.hops) > 0
+    assert ing.stats.listener_errors == broken.calls  # every failure counted
+    logged = [r for r in caplog.records if "isolated" in r.getMessage()]
+    assert len(logged) == 3  # one line per (listener, hook, kind), not one per call
+    assert {r.getMessage().split(" raised")[0] for r in logged} == {
+        "listener Broken.on_window", "listener Broken.on_hop", "listener Broken.on_frame"}
+
+
+def test_a_silent_robot_goes_stale_after_stale_s_of_team_time_not_receive_time():
+    """At a 10x speed-up 3 s of team time pass in 0.3 s of receive time: the others' clocks tell."""
+    ing, got = Ingest(IngestConfig(stale_s=3.0)), Hops()
+    ing.listeners.append(got)
+    stale_at = None
+    for c in team_stream(vehicles=3, seconds=40.0):
+        # compress receive time 10x, as a sped-up simulation delivers it; robot 3 falls silent at 20 s
+        t = (c.recv_ns - int(START_UNIX_S * NS)) / NS
+        if c.link.endswith("14542") and t >= 20.0:
+            continue
+        c = c.__class__(c.link, int(START_UNIX_S * NS) + (c.recv_ns - int(START_UNIX_S * NS)) // 10, c.data)
+        ing.feed(c)
+        if stale_at is None and (3, "stale") in got.events:
+            stale_at = ing.team_now_s - START_UNIX_S
+    assert stale_at is not None and 23.0 <= stale_at <= 23.5
+    # the others' windows went on after the silence (robot 3 no longer holds the team)
+    assert max(t for t, s in got.hops if s == [1, 2]) - START_UNIX_S > 35.0
