@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import logging
 
+import pytest
+
 from bridge.bench_ingest import START_UNIX_S, team_stream
 from bridge.ingest import Ingest, IngestConfig
 
@@ -92,3 +94,26 @@ def test_a_silent_robot_goes_stale_after_stale_s_of_team_time_not_receive_time()
     assert stale_at is not None and 23.0 <= stale_at <= 23.5
     # the others' windows went on after the silence (robot 3 no longer holds the team)
     assert max(t for t, s in got.hops if s == [1, 2]) - START_UNIX_S > 35.0
+
+
+def test_record_asks_for_the_slots_so_a_replay_of_its_file_has_them(tmp_path):
+    """Live and replay compute the same formation error only if the file carries the slots."""
+    import subprocess
+    import sys
+
+    from bridge.replay import open_log, replay
+    from sitl_fake.scenario import Scenario
+
+    out = tmp_path / "run.mcap"
+    proc = subprocess.run([sys.executable, "-m", "trust_monitor.cli", "record", "--vehicles", "3",
+                           "--speedup", "10", "--duration", "4", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    ing = Ingest()
+    replay(open_log(out), ing)
+    ing.finish()
+    expected = Scenario().formation(3)
+    assert sorted(ing.robots) == [1, 2, 3]
+    for sysid, robot in ing.robots.items():
+        assert robot.slot_ned is not None, f"uav{sysid} has no slot in the replay"
+        assert robot.slot_ned == pytest.approx(tuple(expected[sysid - 1]), abs=1e-3)

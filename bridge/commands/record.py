@@ -2,7 +2,9 @@
 
 The bridge alone, no trust: every frame received is recorded exactly as it arrived (/mavlink/rx,
 one channel per link), and the robots' state and position (/uav{N}/state, /uav{N}/location, a few
-times a second each) as the bridge's ingest sees them, so Foxglove shows the team on a map.
+times a second each) as the bridge's ingest sees them, so Foxglove shows the team on a map. Like a
+ground station, it asks each robot that appears for its formation slot parameters (FORM_SLOT_N/E/D;
+the requests are in /mavlink/tx), so a replay of the file has the slots the live monitor had.
 
 Without --connect it starts the bundled fake SITL (`python -m sitl_fake.cli`) on free loopback ports
 and records its API streams. Ctrl-C (or SIGTERM, or the end of --duration) stops the recording and
@@ -26,6 +28,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from bridge.commands import UsageError, command, inspect
+from bridge.guidance import Guidance, Sender
 from bridge.ingest import Ingest, IngestConfig
 from bridge.links import Link, LinkError, LinkSet, open_link
 from bridge.mcap_log import Recorder, default_log_path
@@ -222,7 +225,9 @@ def run(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         print(f"recording {', '.join(links.links)} to {out} (Ctrl-C to stop)", file=sys.stderr)
         with Recorder(out, metadata=meta) as recorder:
-            ingest.listeners.append(recorder)
+            # Guidance asks each new robot for its formation slot (FORM_SLOT_*): the request goes to
+            # /mavlink/tx and the answer to /mavlink/rx, so a replay sees the slots the live run saw
+            ingest.listeners += [recorder, Guidance(Sender(links, on_tx=recorder.write_raw), ingest.robots)]
             summary = record_links(links, ingest, recorder, duration_s=args.duration, stop=stop, status=_status)
             why = stop.reasons[0] if stop.is_set() else summary.stopped_by
             counts = recorder.message_counts()
