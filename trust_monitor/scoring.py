@@ -1,0 +1,162 @@
+"""Scoring: one hop's windows -> per-robot features -> one model call -> one trust record per robot.
+
+An Ingest listener (`on_hop`). Per hop, for every robot the bridge knows:
+
+- a robot with a window in the hop gets its features (``features.hop_features``, the feature set the
+  model was trained on, checked once); a row with a non-finite feature never reaches the model and is
+  scored ``no_data``;
+- a robot without a window is ``stale`` if its link is, else ``no_data`` (not enough samples yet,
+  or a silence shorter than the stale time).
+
+The model is called **once per hop** on every finite row plus, for each row, one variant per feature
+with that feature moved to the hop's median over the flying robots: the variant that raises trust
+most names the feature that drives a low trust (`TrustRecord.driver`). Features outside the feasible
+box are clipped to it for the model (it never saw anything outside), and kept as measured in the
+record.
+
+The state says what the robot is doing, from its last heartbeat and landed state: ``flying`` (armed,
+in the air, in a task mode: PX4 Mission/Offboard, ArduPilot Auto/Guided), ``commanded`` (in the air
+in any other mode: Hold, Return, Land, Takeoff...), ``grounded`` (disarmed or on the ground),
+``stale`` (link lost), ``no_data``. Everything here is a function of the windows and of the robots'
+state when the hop is cut, so a replay gives the live run's records exactly.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bridge.window import Window
+from trust_monitor.features import ROBOT_SET, FeatureSet, feature_box, hop_features
+from trust_monitor.levels import nearest_level
+
+STATES = ("flying", "commanded", "grounded", "stale", "no_data")
+TASK_MODES = frozenset({"MISSION", "OFFBOARD", "AUTO", "GUIDED"})  # modes in which a robot flies the task
+
+
+@dataclass(frozen=True)
+class TrustRecord:
+    """One robot's trust at one hop: the `/uav{N}/trust` message (``to_json``) plus what the policy
+    needs besides (driver, battery)."""
+
+    t: float  # team time, s (the window's end on the hop grid)
+    sysid: int
+    trust: float | None
+    level: float | None
+    lower: float | None
+    upper: float | None
+    features: dict[str, float]
+    state: str
+    model: str
+    window: tuple[float, float] | None = None  # [t_start, t_end) of the scored window
+    driver: str | None = None  # the feature whose move to the team median raises trust most
+    battery: float | None = None  # remaining 0..1, as the vehicle reports it
+    battery_state: str | None = None  # BATTERY_STATUS charge state (OK, LOW, CRITICAL, ...)
+    psi: np.ndarray | None = field(default=None, repr=False, compare=False)  # (F,) features in model order
+
+    @property
+    def scored(self) -> bool:
+        return self.trust is not None
+
+    def to_json(self) -> dict:
+        return {"t": self.t, "sysid": self.sysid, "trust": self.trust, "level": self.level,
+                "lower": self.lower, "upper": self.upper, "features": self.features, "state": self.state,
+                "model": self.model, "window": None if self.window is None else list(self.window)}
+
+
+def trust_topic(sysid: int) -> str:
+    return f"/uav{sysid}/trust"
+
+
+def robot_state(robot) -> str:
+    """A bridge RobotState -> flying | commanded | grounded | stale (see the module docstring)."""
+    if robot.link.stale:
+        return "stale"
+    if not robot.armed or robot.landed_state == "ON_GROUND":
+        return "grounded"
+    if robot.landed_state in ("TAKEOFF", "LANDING"):
+        return "commanded"
+    return "flying" if (robot.mode or "").upper() in TASK_MODES else "commanded"
+
+
+class Scorer:
+    """Ingest listener: each hop -> `on_records(t_end, records)`, records in sysid order.
+
+    `robots` is `Ingest.robots` (their state and battery at the hop). The model must have been trained
+    on `feature_set` (refused at construction otherwise)."""
+
+    def __init__(self, model, robots: dict, on_records: Callable[[float, list[TrustRecord]], None],
+                 feature_set: FeatureSet = ROBOT_SET):
+        model.check_feature_set(feature_set)
+        self.model = model
+        self.robots = robots
+        self.on_records = on_records
+        self.feature_set = feature_set
+        self.names = feature_set.features
+        self.low, self.high = feature_box(self.names)
+        self.model_id = model.version
+        self.hops = 0
+        self.rows_scored = 0
+
+    def set_model(self, model) -> None:
+        """Swap in a retrained model (same feature set); the next hop uses it."""
+        model.check_feature_set(self.feature_set)
+        self.model, self.model_id = model, model.version
+
+    def on_hop(self, t_end: float, windows: Sequence[Window]) -> None:
+        self.hops += 1
+        self.on_records(t_end, self.score(t_end, windows))
+
+    def score(self, t_end: float, windows: Sequence[Window]) -> list[TrustRecord]:
+        psi = hop_features(windows, self.names)  # (R, F)
+        states = [robot_state(self.robots[w.sysid]) for w in windows]
+        finite = np.isfinite(psi).all(axis=1)
+        trust = lower = upper = np.zeros(0)
+        drivers: list[str | None] = [None] * len(windows)
+        if finite.any():
+            trust, lower, upper, drivers_ok = self._predict(psi[finite], [s for s, f in zip(states, finite) if f])
+            it = iter(drivers_ok)
+            drivers = [next(it) if f else None for f in finite]
+        records: dict[int, TrustRecord] = {}
+        k = 0
+        for w, row, state, ok, driver in zip(windows, psi, states, finite, drivers):
+            feats = {n: float(v) for n, v in zip(self.names, row)}
+            robot = self.robots[w.sysid]
+            common = dict(t=t_end, sysid=w.sysid, features=feats, model=self.model_id,
+                          window=(w.t_start, w.t_end), battery=_finite_or_none(robot.battery_remaining),
+                          battery_state=robot.battery_charge_state, psi=row)
+            if ok:
+                tr = float(trust[k])
+                records[w.sysid] = TrustRecord(trust=tr, level=float(nearest_level(tr)), lower=float(lower[k]),
+                                               upper=float(upper[k]), state=state, driver=driver, **common)
+                k += 1
+            else:
+                records[w.sysid] = TrustRecord(trust=None, level=None, lower=None, upper=None,
+                                               state="no_data", **common)
+        for sysid, robot in self.robots.items():
+            if sysid not in records:
+                records[sysid] = TrustRecord(
+                    t=t_end, sysid=sysid, trust=None, level=None, lower=None, upper=None, features={},
+                    state="stale" if robot.link.stale else "no_data", model=self.model_id,
+                    battery=_finite_or_none(robot.battery_remaining), battery_state=robot.battery_charge_state)
+        self.rows_scored += int(finite.sum())
+        return [records[s] for s in sorted(records)]
+
+    def _predict(self, psi: np.ndarray, states: list[str]):
+        """psi (N, F) finite rows -> trust, lower, upper (N,) and the driver of each row, one model call."""
+        n, f = psi.shape
+        clipped = np.clip(psi, self.low, self.high)
+        flying = [i for i, s in enumerate(states) if s == "flying"]
+        median = np.median(clipped[flying] if flying else clipped, axis=0)  # (F,)
+        variants = np.repeat(clipped[:, None, :], f, axis=1)  # (N, F, F): row i with feature j at the median
+        variants[:, np.arange(f), np.arange(f)] = median
+        batch = np.concatenate([clipped, variants.reshape(n * f, f)])
+        trust, lower, upper = self.model.predict_band(batch)
+        gain = trust[n:].reshape(n, f) - trust[:n, None]  # (N, F)
+        drivers = [self.names[int(j)] if gain[i, j] > 0 else None for i, j in enumerate(gain.argmax(axis=1))]
+        return trust[:n], lower[:n], upper[:n], drivers
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
