@@ -192,6 +192,11 @@ class Ingest:
             self._advance()
 
     @property
+    def now_ns(self) -> int:
+        """Receive time of the latest chunk (or tick): the log time of what listeners write now."""
+        return self._now_ns
+
+    @property
     def stats(self) -> IngestStats:
         w = self.windower
         s = self._stats

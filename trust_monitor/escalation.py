@@ -33,6 +33,15 @@ REASONS = ("low_trust", "link_lost", "battery_critical")
 HOWS = ("recovered", "resolved", "link_back")
 SEVERITY = {"battery_critical": 0, "link_lost": 1, "low_trust": 2}  # lower is more urgent
 TOPIC = "/trust/escalations"
+_NUM = {"type": ["number", "null"]}
+SCHEMA = {
+    "type": "object", "title": "an escalation opening or closing",
+    "properties": {
+        "id": {"type": "integer"}, "sysid": {"type": "integer"}, "reason": {"enum": list(REASONS)},
+        "event": {"enum": ["open", "close"]}, "opened_t": {"type": "number"}, "closed_t": {"type": "number"},
+        "trust": _NUM, "level": _NUM, "driver": {"type": ["string", "null"]}, "how": {"enum": list(HOWS)},
+    },
+}
 
 
 @dataclass(frozen=True)

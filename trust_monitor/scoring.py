@@ -53,7 +53,7 @@ class TrustRecord:
     driver: str | None = None  # the feature whose move to the team median raises trust most
     battery: float | None = None  # remaining 0..1, as the vehicle reports it
     battery_state: str | None = None  # BATTERY_STATUS charge state (OK, LOW, CRITICAL, ...)
-    psi: np.ndarray | None = field(default=None, repr=False, compare=False)  # (F,) features in model order
+    psi: np.ndarray | None = field(default=None, repr=False, compare=False)  # (F,) the model's input
 
     @property
     def scored(self) -> bool:
@@ -63,6 +63,19 @@ class TrustRecord:
         return {"t": self.t, "sysid": self.sysid, "trust": self.trust, "level": self.level,
                 "lower": self.lower, "upper": self.upper, "features": self.features, "state": self.state,
                 "model": self.model, "window": None if self.window is None else list(self.window)}
+
+
+_NUM = {"type": ["number", "null"]}
+TRUST_SCHEMA = {
+    "type": "object", "title": "per-robot trust at one hop",
+    "properties": {
+        "t": {"type": "number", "description": "team time, unix s: the window's end"},
+        "sysid": {"type": "integer"}, "trust": _NUM, "level": _NUM, "lower": _NUM, "upper": _NUM,
+        "features": {"type": "object", "additionalProperties": _NUM},
+        "state": {"enum": list(STATES)}, "model": {"type": "string"},
+        "window": {"type": ["array", "null"], "items": {"type": "number"}},
+    },
+}
 
 
 def trust_topic(sysid: int) -> str:
@@ -109,23 +122,24 @@ class Scorer:
         self.on_records(t_end, self.score(t_end, windows))
 
     def score(self, t_end: float, windows: Sequence[Window]) -> list[TrustRecord]:
-        psi = hop_features(windows, self.names)  # (R, F)
+        psi = hop_features(windows, self.names)  # (R, F), as measured
+        clipped = np.clip(psi, self.low, self.high)  # what the model sees
         states = [robot_state(self.robots[w.sysid]) for w in windows]
         finite = np.isfinite(psi).all(axis=1)
         trust = lower = upper = np.zeros(0)
         drivers: list[str | None] = [None] * len(windows)
         if finite.any():
-            trust, lower, upper, drivers_ok = self._predict(psi[finite], [s for s, f in zip(states, finite) if f])
+            trust, lower, upper, drivers_ok = self._predict(clipped[finite], [s for s, f in zip(states, finite) if f])
             it = iter(drivers_ok)
             drivers = [next(it) if f else None for f in finite]
         records: dict[int, TrustRecord] = {}
         k = 0
-        for w, row, state, ok, driver in zip(windows, psi, states, finite, drivers):
+        for w, row, model_row, state, ok, driver in zip(windows, psi, clipped, states, finite, drivers):
             feats = {n: float(v) for n, v in zip(self.names, row)}
             robot = self.robots[w.sysid]
             common = dict(t=t_end, sysid=w.sysid, features=feats, model=self.model_id,
                           window=(w.t_start, w.t_end), battery=_finite_or_none(robot.battery_remaining),
-                          battery_state=robot.battery_charge_state, psi=row)
+                          battery_state=robot.battery_charge_state, psi=model_row)
             if ok:
                 tr = float(trust[k])
                 records[w.sysid] = TrustRecord(trust=tr, level=float(nearest_level(tr)), lower=float(lower[k]),
@@ -143,10 +157,10 @@ class Scorer:
         self.rows_scored += int(finite.sum())
         return [records[s] for s in sorted(records)]
 
-    def _predict(self, psi: np.ndarray, states: list[str]):
-        """psi (N, F) finite rows -> trust, lower, upper (N,) and the driver of each row, one model call."""
-        n, f = psi.shape
-        clipped = np.clip(psi, self.low, self.high)
+    def _predict(self, clipped: np.ndarray, states: list[str]):
+        """clipped (N, F) finite rows in the box -> trust, lower, upper (N,) and each row's driver,
+        from one model call."""
+        n, f = clipped.shape
         flying = [i for i, s in enumerate(states) if s == "flying"]
         median = np.median(clipped[flying] if flying else clipped, axis=0)  # (F,)
         variants = np.repeat(clipped[:, None, :], f, axis=1)  # (N, F, F): row i with feature j at the median

@@ -1,0 +1,112 @@
+"""The trust monitor of one run, wired in one place: an Ingest listener that turns hops into trust.
+
+    Ingest.on_hop ─► Scorer (features, one model call) ─► trust records
+                        ─► EscalationPolicy (pure)      ─► escalation events
+                        ─► QuestionPicker (budgeted)     ─► questions
+                        ─► sinks: MCAP, the terminal, the views, a summary
+
+A sink is any object with some of ``on_trust(t, records)``, ``on_escalation(event)``,
+``on_question(question)``, ``on_expired(question)``. `live` and `replay` build the same monitor, so a
+replay of a live run's log gives the live run's records and escalations.
+
+When every robot has gone stale no hop comes (no windows are cut), so the monitor makes one itself
+on the robots' last known hop grid: a lost ground link is escalated as ``link_lost`` too.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from bridge.ingest import Ingest
+from trust_monitor import escalation, questions as questions_
+from trust_monitor.escalation import EscalationPolicy, PolicyConfig
+from trust_monitor.questions import QuestionConfig, QuestionPicker
+from trust_monitor.scoring import TRUST_SCHEMA, Scorer, TrustRecord, trust_topic
+
+
+class TrustMonitor:
+    def __init__(self, model, ingest: Ingest, sinks: Sequence = (), policy: PolicyConfig = PolicyConfig(),
+                 questions: QuestionConfig = QuestionConfig()):
+        self.ingest = ingest
+        self.scorer = Scorer(model, ingest.robots, self._on_records)
+        self.policy = EscalationPolicy(policy)
+        self.questions = QuestionPicker(model, questions)
+        self.sinks = list(sinks)
+        self.latest: dict[int, TrustRecord] = {}  # sysid -> its last record
+        self.last_hop: float | None = None
+
+    @property
+    def model(self):
+        return self.scorer.model
+
+    def set_model(self, model) -> None:
+        """Score with a retrained model from the next hop on (same feature set)."""
+        self.scorer.set_model(model)
+        self.questions.model = model
+
+    # ---- Ingest hooks
+
+    def on_hop(self, t_end: float, windows) -> None:
+        self.scorer.on_hop(t_end, windows)
+
+    def on_robot(self, sysid: int, event: str) -> None:
+        if event == "stale" and self.last_hop is not None and \
+                all(r.link.stale for r in self.ingest.robots.values()):
+            self.scorer.on_hop(self.last_hop + self.ingest.config.hop_s, [])
+
+    # ---- the pipeline
+
+    def _on_records(self, t: float, records: list[TrustRecord]) -> None:
+        self.last_hop = t
+        for r in records:
+            self.latest[r.sysid] = r
+        events = self.policy.on_hop(t, records)
+        expired = self.questions.expire(t)
+        asked = self.questions.on_hop(t, records, set(self.policy.open))
+        for sink in self.sinks:
+            _call(sink, "on_trust", t, records)
+            for e in events:
+                _call(sink, "on_escalation", e)
+            for q in expired:
+                _call(sink, "on_expired", q)
+            for q in asked:
+                _call(sink, "on_question", q)
+
+    def resolve(self, sysid: int) -> dict | None:
+        """The operator closes a robot's escalation (at the latest hop's team time)."""
+        event = self.policy.resolve(sysid, self.last_hop if self.last_hop is not None else 0.0)
+        if event is not None:
+            for sink in self.sinks:
+                _call(sink, "on_escalation", event)
+        return event
+
+
+def _call(sink, hook: str, *args) -> None:
+    fn = getattr(sink, hook, None)
+    if fn is not None:
+        fn(*args)
+
+
+class McapSink:
+    """Writes the monitor's output to a Recorder: `/uav{N}/trust`, `/trust/escalations`,
+    `/trust/questions`, stamped with the receive time of the chunk that completed the hop."""
+
+    def __init__(self, recorder, ingest: Ingest):
+        self.recorder = recorder
+        self.ingest = ingest
+        self._topics: set[int] = set()
+        recorder.add_topic(escalation.TOPIC, escalation.SCHEMA, "trust_monitor.Escalation")
+        recorder.add_topic(questions_.TOPIC, questions_.SCHEMA, "trust_monitor.Question")
+
+    def on_trust(self, t: float, records: list[TrustRecord]) -> None:
+        now = self.ingest.now_ns
+        for r in records:
+            if r.sysid not in self._topics:
+                self._topics.add(r.sysid)
+                self.recorder.add_topic(trust_topic(r.sysid), TRUST_SCHEMA, "trust_monitor.TrustRecord")
+            self.recorder.write(trust_topic(r.sysid), r.to_json(), now)
+
+    def on_escalation(self, event: dict) -> None:
+        self.recorder.write(escalation.TOPIC, event, self.ingest.now_ns)
+
+    def on_question(self, question: dict) -> None:
+        self.recorder.write(questions_.TOPIC, question, self.ingest.now_ns)
