@@ -165,12 +165,15 @@ class SitlChild:
         return bool(died)
 
 
-def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int) -> SitlChild:
+def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int,
+                    extra_args: tuple[str, ...] = ()) -> SitlChild:
     """Start the fake SITL, sending vehicle i's API stream to api_port + i; it dies with us
-    (Linux: PR_SET_PDEATHSIG), so a recorder killed hard leaves no simulator behind."""
+    (Linux: PR_SET_PDEATHSIG), so a recorder killed hard leaves no simulator behind. `extra_args`
+    (faults, a truth file...) are passed on; without a `--truth` in them none is written."""
+    truth = [] if "--truth" in extra_args else ["--no-truth"]
     cmd = [sys.executable, "-m", "sitl_fake.cli", "--vehicles", str(vehicles), "--speedup", str(speedup),
            "--seed", str(seed), "--host", "127.0.0.1", "--api-port", str(api_port), "--no-gcs-stream",
-           "--bind-api", "0", "--bind-gcs", "0", "--no-truth", "--log-level", "WARNING"]
+           "--bind-api", "0", "--bind-gcs", "0", *truth, "--log-level", "WARNING", *extra_args]
     log = tempfile.TemporaryFile()
     return SitlChild(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=log, preexec_fn=_die_with_parent), log)
 
@@ -189,58 +192,107 @@ def _status(elapsed: float, summary: RecordSummary, ingest: Ingest) -> None:
           f"{ingest.stats.bad_frames} bad frames", file=sys.stderr)
 
 
-@command
-def run(args: argparse.Namespace) -> int:
+class RecordingSession:
+    """What `record` and `live` share: the links (or the bundled fake SITL on free loopback ports), an
+    Ingest, the Recorder, Guidance (which asks new robots for their slots and sends commands), and
+    SIGINT/SIGTERM turned into a stop flag the loop checks. Use it as a context manager; `run` is the
+    live loop. `extra_sitl_args` go to the simulator's command line (e.g. faults)."""
+
+    def __init__(self, args: argparse.Namespace, out: Path, config: IngestConfig = IngestConfig(),
+                 extra_sitl_args: tuple[str, ...] = (), signing_key: bytes | None = None):
+        self.args = args
+        self.out = out
+        self.config = config
+        self.extra_sitl_args = extra_sitl_args
+        self.signing_key = signing_key
+        self.stop = StopFlag()
+        self.links = LinkSet()
+        self.child: SitlChild | None = None
+        self.sitl_failed = False
+        self.ingest = Ingest(config)
+        self.recorder: Recorder | None = None
+        self.guidance: Guidance | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> "RecordingSession":
+        # SIGINT and SIGTERM set a flag that the loop checks, rather than raising in the middle of a
+        # write; SIGINT explicitly, since a shell's background job starts with it ignored
+        def on_signal(signum, frame) -> None:
+            self.stop.set(signal.Signals(signum).name)
+
+        self._previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            if self.args.connect:
+                for url in self.args.connect:
+                    self.links.add(open_link(url))
+            else:
+                base, opened = open_port_block(min(self.args.vehicles, _SITL_PORT_SLOTS))
+                for link in opened:
+                    self.links.add(link)
+                self.child = start_fake_sitl(self.args.vehicles, self.args.speedup, self.args.seed, base,
+                                             self.extra_sitl_args)
+                self.child.watch(self.stop)
+            meta = {"links": " ".join(self.links.links), "command": " ".join(sys.argv),
+                    "source": "fake SITL" if self.child else "connect"}
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            self.recorder = Recorder(self.out, metadata=meta)
+        except BaseException:
+            self._cleanup()
+            raise
+        # Guidance asks each new robot for its formation slot (FORM_SLOT_*): the request goes to
+        # /mavlink/tx and the answer to /mavlink/rx, so a replay sees the slots the live run saw
+        self.guidance = Guidance(Sender(self.links, signing_key=self.signing_key, on_tx=self.recorder.write_raw),
+                                 self.ingest.robots)
+        self.ingest.listeners += [self.recorder, self.guidance]
+        return self
+
+    def run(self, duration_s: float | None, status=None) -> tuple[RecordSummary, str]:
+        """The live loop until the duration, a signal, the simulator's exit or a write error; returns
+        the summary and why it stopped."""
+        summary = record_links(self.links, self.ingest, self.recorder, duration_s=duration_s, stop=self.stop,
+                               status=status)
+        return summary, self.stop.reasons[0] if self.stop.is_set() else summary.stopped_by
+
+    def __exit__(self, *exc) -> None:
+        self._cleanup()
+
+    def _cleanup(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+        self.stop.set("end")  # from here on the simulator's exit is ours, not news
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
+        if self.child is not None:
+            self.sitl_failed = self.child.stop()
+            self.child = None
+        self.links.close()
+
+
+def check_run_arguments(args: argparse.Namespace) -> None:
+    """The checks `record` and `live` share: a positive duration, a sane simulator, a new file."""
     if args.duration is not None and not args.duration > 0:  # NaN is not
         raise UsageError("--duration must be positive")
     if not args.connect and (args.vehicles < 1 or not 0 < args.speedup < math.inf):
         raise UsageError("--vehicles must be at least 1 and --speedup positive")
-    out = args.out or default_log_path()
     if args.out is not None and args.out.exists():
         raise UsageError(f"{args.out} exists; choose another --out")
-    # SIGINT and SIGTERM set a flag that the loop checks, rather than raising in the middle of a
-    # write; SIGINT explicitly, since a shell's background job starts with it ignored
-    stop = StopFlag()
 
-    def on_signal(signum, frame) -> None:
-        stop.set(signal.Signals(signum).name)
 
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    child = None
-    sitl_failed = False
-    links = LinkSet()
+@command
+def run(args: argparse.Namespace) -> int:
+    check_run_arguments(args)
+    out = args.out or default_log_path()
     try:
-        if args.connect:
-            for url in args.connect:
-                links.add(open_link(url))
-        else:
-            base, opened = open_port_block(min(args.vehicles, _SITL_PORT_SLOTS))
-            for link in opened:
-                links.add(link)
-            child = start_fake_sitl(args.vehicles, args.speedup, args.seed, base)
-            child.watch(stop)
-        ingest = Ingest(IngestConfig())
-        meta = {"links": " ".join(links.links), "command": " ".join(sys.argv),
-                "source": "fake SITL" if child else "connect"}
-        out.parent.mkdir(parents=True, exist_ok=True)
-        print(f"recording {', '.join(links.links)} to {out} (Ctrl-C to stop)", file=sys.stderr)
-        with Recorder(out, metadata=meta) as recorder:
-            # Guidance asks each new robot for its formation slot (FORM_SLOT_*): the request goes to
-            # /mavlink/tx and the answer to /mavlink/rx, so a replay sees the slots the live run saw
-            ingest.listeners += [recorder, Guidance(Sender(links, on_tx=recorder.write_raw), ingest.robots)]
-            summary = record_links(links, ingest, recorder, duration_s=args.duration, stop=stop, status=_status)
-            why = stop.reasons[0] if stop.is_set() else summary.stopped_by
+        with RecordingSession(args, out) as session:
+            print(f"recording {', '.join(session.links.links)} to {out} (Ctrl-C to stop)", file=sys.stderr)
+            summary, why = session.run(args.duration, status=_status)
+            recorder = session.recorder
             counts = recorder.message_counts()
     except LinkError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    finally:
-        stop.set("end")  # from here on the simulator's exit is ours, not news
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        if child is not None:
-            sitl_failed = child.stop()
-        links.close()
+    ingest = session.ingest
     robots = ", ".join(f"uav{s}" for s in sorted(ingest.robots)) or "no robots"
     print(f"{out}: {counts.get('/mavlink/rx', 0)} chunks in {summary.seconds:.1f} s ({robots}; "
           f"{ingest.stats.bad_frames} bad frames); stopped by {why}",
@@ -248,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
     if recorder.error is not None:
         print(f"error: {out}: {recorder.error.strerror or recorder.error}; {recorder.dropped} messages "
               "not written", file=sys.stderr)
-    if sitl_failed or recorder.error is not None:
+    if session.sitl_failed or recorder.error is not None:
         return 1
     # what a replay of the finished file holds: proof that it reads back, and the per-robot summary
     print(inspect.render(inspect.summarise(out, IngestConfig())))
