@@ -11,6 +11,8 @@ import sys
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "live": ("trust_monitor.commands.live", "watch a team's trust live (default: the bundled fake SITL with two faults)"),
+    "replay": ("trust_monitor.commands.replay", "re-score an MCAP or tlog recording: trust, escalations, questions"),
     "record": ("bridge.commands.record", "record MAVLink from links (default: the bundled fake SITL) to MCAP"),
     "inspect": ("bridge.commands.inspect", "summarise an MCAP or tlog file per robot"),
     "export-tlog": ("bridge.commands.export_tlog", "write an MCAP recording's raw frames as a .tlog"),

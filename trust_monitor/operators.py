@@ -115,3 +115,15 @@ def population(n: int = 10, seed: int = 0) -> list[SimulatedOperator]:
 def easy_operator() -> SimulatedOperator:
     """A near-noiseless linear rater with the standard thresholds: for tests and sanity checks."""
     return SimulatedOperator("easy", "linear", np.array([1.0, 1.0, 1.0]), 0.2, 0.02, BOUNDARIES.copy())
+
+
+def reference_operator() -> SimulatedOperator:
+    """The operator the bundled per-robot model was trained to imitate (trust_monitor/default_model.py).
+
+    It judges one robot's 10 s window: formation keeping and a steady heading weigh most (about 3.6 m
+    of formation error, or a heading variance of 0.26 against the team, alone bring trust below -0.25);
+    speed matters little, and hovering (a search at a target) is not distrusted. Inverted U in speed,
+    standard thresholds, rating noise σ = 0.1, 2 % preference mistakes.
+    """
+    return SimulatedOperator("reference", "inverted_u", np.array([0.3, 3.0, 2.5]), -4.56, 0.1,
+                             BOUNDARIES.copy(), mistake=0.02)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import socket
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,15 +56,16 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def fly(flight: Flight, listeners: Sequence = (), config: IngestConfig = IngestConfig(),
-        keep_chunks: bool = False) -> FlownRun:
-    """Fly `flight` to its end; `listeners` are added to the Ingest after Guidance. Returns the run."""
+def fly(flight: Flight, listeners: Callable[[Ingest], Sequence] = lambda ingest: (),
+        config: IngestConfig = IngestConfig(), keep_chunks: bool = False) -> FlownRun:
+    """Fly `flight` to its end. `listeners(ingest)` makes the Ingest listeners (added after Guidance;
+    they may keep the Ingest, e.g. for its robots' states). Returns the run."""
     port = free_udp_port()
     links = LinkSet([open_link(f"udpin:127.0.0.1:{port}")])
     ingest = Ingest(config)
     chunks: list[RawChunk] | None = [] if keep_chunks else None
     sender = Sender(links, on_tx=chunks.append if keep_chunks else None)
-    ingest.listeners += [Guidance(sender, ingest.robots), *listeners]
+    ingest.listeners += [Guidance(sender, ingest.robots), *listeners(ingest)]
     with tempfile.TemporaryDirectory() as tmp:
         truth_path = Path(tmp) / "truth.jsonl"
         cfg = SitlConfig(vehicles=flight.vehicles, seed=flight.seed, scenario=flight.scenario(),

@@ -1,0 +1,117 @@
+"""`trust-monitor replay LOG [--model M] [--out OUT.mcap] [--json]`: re-score a recording.
+
+Feeds an MCAP recording or a .tlog through the same pipeline as `live` (bridge ingest -> per-robot
+features -> the trust model -> the escalation policy and the question budget) as fast as it reads,
+and writes a new MCAP file: the raw frames as recorded (/mavlink/rx, /mavlink/tx), the robots'
+state and position, and the trust (/uav{N}/trust), escalation (/trust/escalations) and question
+(/trust/questions) topics. Then prints, per robot, the time spent at each trust level and the
+escalations with their reason and open/close times. A replay of a live run's own log gives the live
+run's trust records and escalations.
+
+`--json` prints only one JSON object on stdout:
+{"robots": [{"sysid", "levels": {"-1": s, "-0.5": s, "0": s, "0.5": s, "1": s}, "no_data_s",
+"stale_s", "states", "escalations": [...]}], "escalations": [...], "questions": n, ...}
+(seconds of scored windows at each level). A progress bar goes to stderr on a terminal.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from bridge.commands import UsageError, command
+from bridge.ingest import Ingest, IngestConfig
+from bridge.mcap_log import Recorder
+from bridge.replay import open_log, replay
+from trust_monitor.default_model import load_model
+from trust_monitor.monitor import McapSink, TrustMonitor
+from trust_monitor.summary import RunSummary
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("log", type=Path, metavar="LOG", help="an .mcap recording or a .tlog")
+    parser.add_argument("--model", type=Path, metavar="M", help="a model file (default: the bundled model)")
+    parser.add_argument("--out", type=Path, metavar="OUT.mcap",
+                        help="the re-scored recording (default: logs/<LOG name>.replay.mcap)")
+    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of tables")
+
+
+class _Progress:
+    """A progress bar over the recording's receive time, on stderr and only on a terminal."""
+
+    def __init__(self, enabled: bool):
+        self.bar = tqdm(desc="replay", unit="s", unit_scale=False, file=sys.stderr, mininterval=0.5,
+                        bar_format="{desc}: {n:.0f} s of recording [{elapsed}, {rate_fmt}]") if enabled else None
+        self.first_ns: int | None = None
+        self.shown = 0.0
+
+    def __call__(self, chunk) -> None:
+        if self.bar is None:
+            return
+        if self.first_ns is None:
+            self.first_ns = chunk.recv_ns
+        t = (chunk.recv_ns - self.first_ns) / 1e9
+        if t - self.shown >= 1.0:
+            self.bar.update(t - self.shown)
+            self.shown = t
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def rescore(log: Path, out: Path, model, config: IngestConfig = IngestConfig(), progress: bool = False
+            ) -> tuple[RunSummary, Ingest, object]:
+    """Replay `log` through the trust pipeline into a new recording at `out`; (summary, ingest, result)."""
+    reader = open_log(log)  # a missing file or one that is no log fails here, before `out` is created
+    ingest = Ingest(config)
+    summary = RunSummary(hop_s=config.hop_s)
+    bar = _Progress(progress)
+    with Recorder(out, metadata={"replay_of": str(log), "command": " ".join(sys.argv)},
+                  clock=lambda: ingest.now_ns) as recorder:
+        monitor = TrustMonitor(model, ingest, [McapSink(recorder, ingest), summary])
+        ingest.listeners += [recorder, monitor]
+
+        def on_chunk(chunk) -> None:
+            recorder.write_raw(chunk)
+            bar(chunk)
+
+        try:
+            result = replay(reader, ingest, on_chunk=on_chunk)
+        finally:
+            bar.close()
+    return summary, ingest, result
+
+
+@command
+def run(args: argparse.Namespace) -> int:
+    out = args.out or Path("logs") / f"{args.log.stem}.replay.mcap"
+    if out.exists() and not args.force:
+        raise UsageError(f"{out} exists; use --force to overwrite it, or choose another --out")
+    if args.log.exists() and out.exists() and out.resolve() == args.log.resolve():
+        raise UsageError("--out must not be the log being replayed")
+    try:
+        model = load_model(args.model)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    out.parent.mkdir(parents=True, exist_ok=True)
+    summary, ingest, result = rescore(args.log, out, model, progress=sys.stderr.isatty() and not args.json)
+    report = summary.to_json()
+    if args.json:
+        report.update(file=str(args.log), out=str(out), model=model.version, recorded_s=result.recorded_s,
+                      cut_short=result.cut_short)
+        print(json.dumps(report))
+        return 0
+    print(f"{args.log}: {result.recorded_s:.1f} s recorded, {len(ingest.robots)} robots, re-scored with model "
+          f"{model.version} in {result.wall_s:.1f} s -> {out}", file=sys.stderr)
+    if result.cut_short:
+        print(f"note: the recording was cut short: {result.cut_short}", file=sys.stderr)
+    print(summary.render())
+    return 0
