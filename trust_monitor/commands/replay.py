@@ -69,7 +69,7 @@ class _Progress:
 def rescore(log: Path, out: Path, model, config: IngestConfig = IngestConfig(), progress: bool = False
             ) -> tuple[RunSummary, Ingest, object]:
     """Replay `log` through the trust pipeline into a new recording at `out`; (summary, ingest, result)."""
-    reader = open_log(log)  # a missing file or one that is no log fails here, before `out` is created
+    reader = open_log(log)
     ingest = Ingest(config)
     summary = RunSummary(hop_s=config.hop_s)
     bar = _Progress(progress)
@@ -96,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{out} exists; use --force to overwrite it, or choose another --out")
     if args.log.exists() and out.exists() and out.resolve() == args.log.resolve():
         raise UsageError("--out must not be the log being replayed")
+    open_log(args.log)  # a missing file, or one that is no log, is the first thing to say
     try:
         model = load_model(args.model)
     except ValueError as err:
