@@ -127,7 +127,7 @@ def test_bad_input_is_refused(data):
         STLModel("best")
     with pytest.raises(ValueError, match="scaling"):
         STLModel(scaling="minmax")
-    with pytest.raises(KeyError, match="unknown feature"):
+    with pytest.raises(ValueError, match=r"unknown feature\(s\) \['battery'\]"):
         STLModel(features=("avg_speed", "battery"))
     m = STLModel(seed=0, **FAST)
     with pytest.raises(RuntimeError, match="fit_levels first"):

@@ -16,15 +16,38 @@ on both feedback types (``preferences="joint"``) is an option the benchmark show
 bootstrapped members did worse while tuning. Every option can be set alone:
 ``STLModel("paper", scaling="box")``.
 
+**The band** (:meth:`STLModel.predict_band`), both presets: ``band_members`` (10) extra networks, each
+trained on a Poisson(1) bootstrap resample of the ratings and pairs, beside the members whose mean is
+the prediction (those are untouched: the band members draw from their own generator). For ψ the
+half-width is
+
+    h(ψ) = q · (s(ψ) + c0) + κ · d(ψ)
+
+- s(ψ): RMS deviation of the band members from the predicted trust;
+- d(ψ): distance, in box units ([-1, 1] per feature), to the nearest rated ψ task a saw;
+- κ = ``band_distance`` (0.25 trust per box unit): far from anything rated the band widens even where
+  the members agree (they share one architecture and extrapolate alike);
+- q: split-conformal quantile of the out-of-bag scores (|rating − OOB prediction| − κ·d_loo) / (s_oob + c0)
+  over the ratings, at ``band_coverage`` (0.8); d_loo is the distance to the nearest *other* rating.
+  Too few ratings for that quantile give q = ∞, the whole range.
+
+The band is calibrated against the ratings, which carry the operator's noise and the 0.5 step of the
+levels, so it covers the noiseless trust more often than ``band_coverage``. κ, c0 and the coverage were
+chosen on seeds that ``trust-monitor bench uncertainty`` does not use; its figures are in the README.
+
 The ensemble is one batched network (member weights stacked on a leading axis), so E members train in
-about the time of one.
+about the time of one. Importing this module sets torch to one intra-op thread, process-wide and once:
+networks this small run fastest on one thread, and setting it per call flipped a global under other
+threads.
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import io
+import math
+import os
 import pickle
+import tempfile
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -32,10 +55,13 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from trust_monitor.features import DEFAULT_FEATURES, feature_box
+from trust_monitor.features import REGISTRY, ROBOT_SET, FeatureSet, feature_box, to_box_unit
 from trust_monitor.levels import level_index, nearest_level
 
-FORMAT = "stl-model/1"
+FORMAT = "stl-model/2"
+OLD_FORMATS = ("stl-model/1",)  # no feature-set version: refused, see STLModel.load
+
+torch.set_num_threads(1)  # once, process-wide: see the module docstring
 
 
 @dataclass(frozen=True)
@@ -55,6 +81,11 @@ class ModelConfig:
     epochs_preferences: int = 200
     lr: float = 0.01
     weight_decay: float = 3e-3
+    # The band (predict_band); see the module docstring. Tuned on seeds the uncertainty bench does not use.
+    band_members: int = 10  # bootstrap networks beside the prediction's; 0: no band
+    band_coverage: float = 0.8  # conformal level, against the ratings
+    band_distance: float = 0.25  # κ, trust per box unit of distance to the nearest rating
+    band_floor: float = 0.02  # c0, added to the members' spread
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("scaling", self.scaling, ("none", "box", "standard")),
@@ -64,6 +95,10 @@ class ModelConfig:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         if self.ensemble < 1 or not self.hidden or self.lam < 0 or self.beta <= 0:
             raise ValueError("ensemble must be >= 1, hidden non-empty, lam >= 0, beta > 0")
+        if (self.band_members < 0 or not 0 < self.band_coverage < 1 or self.band_distance < 0
+                or self.band_floor <= 0):
+            raise ValueError("band_members must be >= 0, band_coverage in (0, 1), band_distance >= 0, "
+                             "band_floor > 0")
 
 
 PRESETS: dict[str, ModelConfig] = {
@@ -125,31 +160,74 @@ class _Ratings:
     levels: np.ndarray  # (N,)
 
 
+@dataclass
+class _Band:
+    """What predict_band needs beyond the network: the rated ψ in box units and the calibration."""
+
+    rated_box: np.ndarray  # (N, F) the ratings task a saw, in box units
+    in_bag: np.ndarray  # (B, N) each band member's Poisson weight of each rating (0: out of bag)
+    q: float  # the conformal multiplier (inf: too few out-of-bag ratings to calibrate)
+
+
+def custom_feature_set(names: Sequence[str]) -> FeatureSet:
+    """The FeatureSet a model gets from ``features=names`` alone: ``custom:a,b,c`` version 1.
+
+    Pass ``feature_set=FeatureSet(name, version, names)`` instead to version a definition of your own.
+    """
+    return FeatureSet("custom:" + ",".join(names), 1, tuple(names))
+
+
 class STLModel:
-    """Trust model over ψ rows with named features. See the module docstring for the method.
+    """Trust model over ψ rows of a named, versioned feature set. See the module docstring.
 
     >>> m = STLModel(seed=0)                       # method="improved"; method="paper" for the paper
     >>> m.fit_levels(psi, levels)                  # (N, F), (N,) levels in {-1, -.5, 0, .5, 1}
     >>> m.fit_preferences(psi_p, psi_q, prefer_p)  # (M, F), (M, F), (M,) bool: p preferred
-    >>> m.predict(psi), m.predict_level(psi), m.uncertainty(psi)
+    >>> m.predict(psi), m.predict_level(psi), m.predict_band(psi)
 
-    ``features`` names the columns of ψ (registered in trust_monitor.features); every call that takes
+    ``feature_set`` (default ``ROBOT_SET``, per-robot windows) names the columns of ψ and the version
+    of their definitions; ``features=names`` alone makes :func:`custom_feature_set` of them. Scoring
+    calls :meth:`check_feature_set` with the set its windows were computed with. Every call that takes
     ψ may pass ``feature_names=`` and is refused if they differ from the model's.
     """
 
-    def __init__(self, method: str = DEFAULT_METHOD, *, seed: int = 0,
-                 features: Sequence[str] = DEFAULT_FEATURES, **options):
+    def __init__(self, method: str = DEFAULT_METHOD, *, seed: int = 0, feature_set: FeatureSet | None = None,
+                 features: Sequence[str] | None = None, **options):
         if method not in PRESETS:
             raise ValueError(f"method must be one of {sorted(PRESETS)}, got {method!r}")
-        feature_box(features)  # unknown names fail here, not at the first fit
+        if feature_set is None:
+            feature_set = ROBOT_SET if features is None else custom_feature_set(features)
+        elif features is not None and tuple(features) != feature_set.features:
+            raise ValueError(f"features {tuple(features)} differ from feature set {feature_set.id}'s "
+                             f"{feature_set.features}")
+        unknown = [n for n in feature_set.features if n not in REGISTRY]
+        if unknown:
+            raise ValueError(f"unknown feature(s) {unknown}: register them with register_feature first")
         self.method = method
         self.config = replace(PRESETS[method], **options)
         self.seed = seed
-        self.features = tuple(features)
+        self.feature_set = feature_set
         self.scaling: Scaling | None = None
-        self._net: EnsembleMLP | None = None
+        self._net: EnsembleMLP | None = None  # the prediction's members
+        self._band_net: EnsembleMLP | None = None  # the band's bootstrap members (None: band_members=0)
         self._ratings: _Ratings | None = None
+        self._band: _Band | None = None
         self._generator = torch.Generator().manual_seed(seed)
+        # the band members' own stream, so that the prediction's members train exactly as without them
+        self._band_generator = torch.Generator().manual_seed(
+            int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]))
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        return self.feature_set.features
+
+    def check_feature_set(self, feature_set: FeatureSet) -> None:
+        """Refuse ψ computed with another feature set (a changed definition makes the labels wrong)."""
+        if feature_set != self.feature_set:
+            extra = "" if feature_set.id != self.feature_set.id else (
+                f" (features {feature_set.features} vs {self.features})")
+            raise ValueError(f"model trained on features {self.feature_set.id}; these windows are "
+                             f"{feature_set.id}{extra}")
 
     # ------------------------------------------------------------------ training
 
@@ -160,13 +238,18 @@ class STLModel:
         if len(levels) != len(psi) or len(psi) == 0:
             raise ValueError(f"need as many levels as psi rows (>0), got {len(levels)} and {len(psi)}")
         level_index(levels)  # refuses values that are not levels
-        self.scaling = Scaling.fit(self.config.scaling, psi, self.features)
-        self._net = EnsembleMLP(psi.shape[1], self.config.hidden, self.config.ensemble, self.config.beta,
-                                self._generator)
+        cfg = self.config
+        self.scaling = Scaling.fit(cfg.scaling, psi, self.features)
+        self._net = EnsembleMLP(psi.shape[1], cfg.hidden, cfg.ensemble, cfg.beta, self._generator)
+        self._band_net = (EnsembleMLP(psi.shape[1], cfg.hidden, cfg.band_members, cfg.beta, self._band_generator)
+                          if cfg.band_members else None)
         self._ratings = _Ratings(psi, levels)
         x, y = self.scaling.apply(psi), torch.as_tensor(levels, dtype=torch.float32)
         w = self._sample_weights(len(psi))
-        self._train(self.config.epochs_levels, lambda: _level_loss(self._net(x), y, w), train_beta=False)
+        w_band = self._band_weights(len(psi))
+        self._band = _Band(to_box_unit(psi, self.features), w_band.numpy(), math.inf)
+        self._train(cfg.epochs_levels, lambda net, w: _level_loss(net(x), y, w), (w, w_band), train_beta=False)
+        self._calibrate_band()
         return self
 
     def fit_preferences(self, psi_p, psi_q, prefer_p, *,
@@ -185,54 +268,103 @@ class STLModel:
                              f"{len(psi_p)}, {len(psi_q)}, {len(prefer)}")
         xp, xq = self.scaling.apply(psi_p), self.scaling.apply(psi_q)
         target = torch.as_tensor(prefer.astype(bool), dtype=torch.float32)
-        wp = self._sample_weights(len(prefer))
+        weights = (self._sample_weights(len(prefer)), self._band_weights(len(prefer)))
         learn_beta = self.config.temperature == "learned"
         if self.config.preferences == "joint":
             x, y = self.scaling.apply(self._ratings.psi), torch.as_tensor(self._ratings.levels, dtype=torch.float32)
-            wl = self._sample_weights(len(y))
+            # the band members keep task a's weights of the ratings: out of bag stays out of bag
+            rating_weights = {id(self._net): self._sample_weights(len(y)),
+                              id(self._band_net): torch.as_tensor(self._band.in_bag)}
 
-            def loss():
-                return (_level_loss(self._net(x), y, wl)
-                        + _preference_loss(self._net, xp, xq, target, wp))
+            def loss(net, wp):
+                return (_level_loss(net(x), y, rating_weights[id(net)])
+                        + _preference_loss(net, xp, xq, target, wp))
         else:
             with torch.no_grad():
-                anchor_p, anchor_q = self._net(xp), self._net(xq)
+                anchors = {id(net): (net(xp), net(xq)) for net in self._nets()}
             lam = self.config.lam
 
-            def loss():
-                fp, fq = self._net(xp), self._net(xq)
+            def loss(net, wp):
+                fp, fq = net(xp), net(xq)
+                anchor_p, anchor_q = anchors[id(net)]
                 keep = ((fp - anchor_p) ** 2 + (fq - anchor_q) ** 2).mean(dim=1).sum()
-                return _preference_loss(self._net, xp, xq, target, wp, fp, fq) + lam * keep
-        self._train(self.config.epochs_preferences, loss, train_beta=learn_beta)
+                return _preference_loss(net, xp, xq, target, wp, fp, fq) + lam * keep
+        self._train(self.config.epochs_preferences, loss, weights, train_beta=learn_beta)
+        self._calibrate_band()
         return self
 
+    def _nets(self) -> list[EnsembleMLP]:
+        return [self._net] if self._band_net is None else [self._net, self._band_net]
+
     def _sample_weights(self, n: int) -> torch.Tensor:
-        """(E, n) per-member sample weights: Poisson(1) bootstrap, or all ones."""
+        """(E, n) the prediction's members' sample weights: Poisson(1) bootstrap, or all ones."""
         shape = (self.config.ensemble, n)
         if not self.config.bootstrap or self.config.ensemble == 1:
             return torch.ones(shape)
         return torch.poisson(torch.ones(shape), generator=self._generator)
 
-    def _train(self, epochs: int, loss_fn, *, train_beta: bool) -> None:
-        net = self._net
-        net.log_beta.requires_grad_(train_beta)
-        params = [p for p in net.parameters() if p.requires_grad]
+    def _band_weights(self, n: int) -> torch.Tensor:
+        """(B, n) the band members' Poisson(1) bootstrap weights, from the band's own generator."""
+        return torch.poisson(torch.ones(self.config.band_members, n), generator=self._band_generator)
+
+    def _train(self, epochs: int, loss_fn, weights: tuple[torch.Tensor, torch.Tensor], *,
+               train_beta: bool) -> None:
+        """Full-batch Adam on loss_fn(net, weights) summed over the prediction's and the band's nets.
+
+        The nets share no parameter and Adam updates each tensor on its own, so the prediction's
+        members come out exactly as they would without the band."""
+        nets = self._nets()
+        for net in nets:
+            net.log_beta.requires_grad_(train_beta)
+        params = [p for net in nets for p in net.parameters() if p.requires_grad]
         opt = torch.optim.Adam(params, lr=self.config.lr, weight_decay=self.config.weight_decay)
-        with _single_thread():
-            for _ in range(epochs):
-                opt.zero_grad(set_to_none=True)
-                loss_fn().backward()
-                opt.step()
+        for _ in range(epochs):
+            opt.zero_grad(set_to_none=True)
+            sum(loss_fn(net, w) for net, w in zip(nets, weights)).backward()
+            opt.step()
+
+    def _calibrate_band(self) -> None:
+        """q: the conformal quantile of the ratings' out-of-bag scores (see the module docstring)."""
+        cfg, band = self.config, self._band
+        if self._band_net is None:
+            return
+        trust, extra = self._forward(self._ratings.psi)  # (N,), (B, N)
+        out = band.in_bag == 0  # (B, N)
+        n_out = out.sum(axis=0)
+        gap = np.sqrt(((band.rated_box[:, None] - band.rated_box[None]) ** 2).sum(-1))
+        np.fill_diagonal(gap, np.inf)
+        d_loo = gap.min(axis=1)  # inf for a single rating
+        ok = (n_out > 0) & np.isfinite(d_loo)
+        n = int(ok.sum())
+        rank = math.ceil(cfg.band_coverage * (n + 1))  # the split-conformal order statistic
+        if rank > n:
+            band.q = math.inf
+            return
+        oob = (extra * out).sum(axis=0)[ok] / n_out[ok]
+        spread = np.sqrt((((extra[:, ok] - trust[ok]) ** 2) * out[:, ok]).sum(axis=0) / n_out[ok])
+        residual = np.abs(self._ratings.levels[ok] - oob)
+        score = (residual - cfg.band_distance * d_loo[ok]) / (spread + cfg.band_floor)
+        band.q = max(float(np.sort(score)[rank - 1]), 0.0)
 
     # ------------------------------------------------------------------ prediction
 
+    def _forward(self, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """psi (N, F), checked -> (the prediction (N,), the band members' trust (B, N) or None)."""
+        x = self.scaling.apply(psi)
+        with torch.no_grad():
+            trust = self._net(x).numpy().astype(float).mean(axis=0)
+            extra = None if self._band_net is None else self._band_net(x).numpy().astype(float)
+        return trust, extra
+
     def _members(self, psi, feature_names) -> np.ndarray:
-        """(E, N) each member's trust."""
+        """(E, N) the trust of each member of the prediction."""
+        self._require_fitted()
+        with torch.no_grad():
+            return self._net(self.scaling.apply(self._check_psi(psi, feature_names))).numpy().astype(float)
+
+    def _require_fitted(self) -> None:
         if self._net is None:
             raise RuntimeError("the model is not fitted: call fit_levels first")
-        psi = self._check_psi(psi, feature_names)
-        with torch.no_grad(), _single_thread():
-            return self._net(self.scaling.apply(psi)).numpy().astype(float)
 
     def predict(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) trust in [-1, 1] (the ensemble mean)."""
@@ -242,8 +374,39 @@ class STLModel:
         """psi (N, F) -> (N,) the nearest trust level of the prediction."""
         return nearest_level(self.predict(psi, feature_names=feature_names))
 
+    def predict_band(self, psi, *, feature_names: Sequence[str] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """psi (N, F) -> (trust, lower, upper), each (N,), -1 <= lower <= trust <= upper <= 1.
+
+        trust is :meth:`predict`; the band is trust ± h(ψ) clipped to [-1, 1] (module docstring).
+        One pass over all rows: call it once per hop with every robot's ψ.
+        """
+        self._require_fitted()
+        if self._band_net is None:
+            raise RuntimeError("this model has no band members (band_members=0): retrain it with some")
+        psi = self._check_psi(psi, feature_names)
+        trust, extra = self._forward(psi)
+        cfg = self.config
+        spread = np.sqrt(((extra - trust) ** 2).mean(axis=0))
+        half = self._band.q * (spread + cfg.band_floor) + cfg.band_distance * self._rated_distance(psi)
+        return trust, np.maximum(trust - half, -1.0), np.minimum(trust + half, 1.0)
+
+    def rated_distance(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
+        """psi (N, F) -> (N,) distance in box units to the nearest ψ rated in task a (the band's d)."""
+        self._require_fitted()
+        return self._rated_distance(self._check_psi(psi, feature_names))
+
+    def _rated_distance(self, psi: np.ndarray) -> np.ndarray:
+        rated = self._band.rated_box
+        z = to_box_unit(psi, self.features)
+        # |z|² + |r|² − 2 z·r: (N, N_rated) without an (N, N_rated, F) temporary
+        sq = (z**2).sum(1)[:, None] + (rated**2).sum(1)[None] - 2 * z @ rated.T
+        return np.sqrt(np.maximum(sq.min(axis=1), 0.0))
+
     def uncertainty(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
-        """psi (N, F) -> (N,) spread (std) of the ensemble members; 0 for a single network."""
+        """psi (N, F) -> (N,) spread (std) of the prediction's members; 0 for a single network.
+
+        Not calibrated (see :meth:`predict_band`); active learning ranks candidates by it."""
         return self._members(psi, feature_names).std(axis=0)
 
     def predict_with_uncertainty(self, psi, *, feature_names: Sequence[str] | None = None
@@ -265,47 +428,77 @@ class STLModel:
 
     @property
     def version(self) -> str:
-        """A short digest of the weights: names the model that asked a question (feedback provenance)."""
+        """A short digest of the feature set, method and weights: names the model in trust records
+        and in the provenance of feedback."""
         if self._net is None:
             return "unfitted"
-        digest = hashlib.sha1(self.method.encode())
-        for p in self._net.parameters():
-            digest.update(p.detach().numpy().tobytes())
+        digest = hashlib.sha1(f"{self.feature_set.id}|{self.method}".encode())
+        for net in self._nets():
+            for p in net.parameters():
+                digest.update(p.detach().numpy().tobytes())
         return digest.hexdigest()[:12]
 
     # ------------------------------------------------------------------ persistence
 
     def save(self, path: str | Path) -> None:
-        """Write the model (weights, config, feature names, scaling, the ratings task a saw)."""
+        """Write the model (weights, config, feature set, scaling, the ratings task a saw, the band's
+        calibration), atomically: a temporary file in the same folder, fsync, then a rename over
+        ``path``, so a crash or a full disk leaves the old file (or none), never half a model."""
         if self._net is None:
             raise RuntimeError("the model is not fitted: nothing to save")
+        fs = self.feature_set
         state = {
-            "format": FORMAT, "method": self.method, "seed": self.seed, "features": list(self.features),
+            "format": FORMAT, "method": self.method, "seed": self.seed,
+            "feature_set": {"name": fs.name, "version": fs.version, "features": list(fs.features)},
             "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()},
             "scaling": {"center": torch.as_tensor(self.scaling.center), "scale": torch.as_tensor(self.scaling.scale)},
             "ratings": {"psi": torch.as_tensor(self._ratings.psi), "levels": torch.as_tensor(self._ratings.levels)},
+            "band": {"in_bag": torch.as_tensor(self._band.in_bag), "q": self._band.q},
+            "generators": {"main": self._generator.get_state(), "band": self._band_generator.get_state()},
             "weights": self._net.state_dict(),
+            "band_weights": None if self._band_net is None else self._band_net.state_dict(),
         }
         buf = io.BytesIO()
         torch.save(state, buf)
-        Path(path).write_bytes(buf.getvalue())
+        _write_atomically(Path(path), buf.getvalue())
 
     @classmethod
     def load(cls, path: str | Path) -> "STLModel":
-        """Read a model written by :meth:`save`; a clear ValueError for anything else."""
+        """Read a model written by :meth:`save`; a one-line ValueError for anything else.
+
+        stl-model/1 files (before feature sets were versioned) are refused: which definitions their
+        features had is unknown, so scoring could not check them. Retrain from the feedback store.
+        """
         try:
             state = torch.load(io.BytesIO(Path(path).read_bytes()), weights_only=True)
         except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
             raise ValueError(f"cannot read an STL model from {path}: {err}") from None
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
+        fmt = state.get("format") if isinstance(state, dict) else None
+        if fmt in OLD_FORMATS:
+            raise ValueError(f"{path} is an {fmt} model without a feature-set version; retrain it "
+                             f"(this version reads {FORMAT})")
+        if fmt != FORMAT:
             raise ValueError(f"{path} is not an STL model file ({FORMAT})")
+        fs = state["feature_set"]
+        unknown = [n for n in fs["features"] if n not in REGISTRY]
+        if unknown:
+            raise ValueError(f"{path} uses feature(s) {unknown} that are not registered: "
+                             f"register_feature them before loading")
         config = dict(state["config"], hidden=tuple(state["config"]["hidden"]))
-        m = cls(state["method"], seed=state["seed"], features=state["features"], **config)
+        m = cls(state["method"], seed=state["seed"],
+                feature_set=FeatureSet(fs["name"], fs["version"], tuple(fs["features"])), **config)
         m.scaling = Scaling(state["scaling"]["center"].numpy(), state["scaling"]["scale"].numpy())
         m._ratings = _Ratings(state["ratings"]["psi"].numpy(), state["ratings"]["levels"].numpy())
-        m._net = EnsembleMLP(len(m.features), m.config.hidden, m.config.ensemble, m.config.beta,
-                             m._generator)
+        m._band = _Band(to_box_unit(m._ratings.psi, m.features), state["band"]["in_bag"].numpy(),
+                        float(state["band"]["q"]))
+        m._generator.set_state(state["generators"]["main"])
+        m._band_generator.set_state(state["generators"]["band"])
+        cfg, width = m.config, len(m.features)
+        m._net = EnsembleMLP(width, cfg.hidden, cfg.ensemble, cfg.beta, torch.Generator())
         m._net.load_state_dict(state["weights"])
+        if cfg.band_members:
+            m._band_net = EnsembleMLP(width, cfg.hidden, cfg.band_members, cfg.beta, torch.Generator())
+            m._band_net.load_state_dict(state["band_weights"])
         return m
 
     # ------------------------------------------------------------------ input checks
@@ -337,12 +530,25 @@ def _preference_loss(net: EnsembleMLP, xp, xq, target, w, fp=None, fq=None) -> t
     return ((w * ce).sum(dim=1) / w.sum(dim=1).clamp(min=1)).sum()
 
 
-@contextlib.contextmanager
-def _single_thread():
-    """Tiny networks run fastest on one thread; restore the caller's setting afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _write_atomically(path: Path, data: bytes) -> None:
+    """Write data to path via a temporary file in the same folder, fsync and os.replace."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        yield
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    try:  # the rename itself is durable once the folder is synced (not possible everywhere)
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
     finally:
-        torch.set_num_threads(before)
+        os.close(dir_fd)
