@@ -1,4 +1,4 @@
-"""Window: one robot's samples over a stretch of team time, plus the team's positions at the same times.
+"""Window: one robot's samples over a stretch of team time, plus the team's state at the same times.
 
 This is the contract between the bridge (which cuts windows) and the trust monitor (which turns them
 into features); the trust monitor reads only these fields.
@@ -22,6 +22,7 @@ class Window:
     team_sysids: tuple[int, ...]  # (R,) robots of the team in this window; includes sysid
     team_pos_ned: np.ndarray  # (T, R, 3) m, team positions at times t; NaN where a robot has no sample
     slots_ned: np.ndarray | None = None  # (R, 3) m, formation slots about the team centroid, if known
+    team_heading: np.ndarray | None = None  # (T, R) rad in [-pi, pi), team headings at times t; NaN as above
     extra: dict[str, np.ndarray] = field(default_factory=dict)  # other (T,) series, e.g. "battery"
 
     @property

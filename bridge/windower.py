@@ -11,8 +11,9 @@ Rules, all on team time (bridge/timebase.py), never on the wall clock:
   leader is out of sync (a badly aligned clock): it neither holds the team up nor is held, its windows
   come due on its own samples. While any live robot's samples wait for clock alignment, nothing is due.
 - A window with fewer than `min_samples` samples is skipped (counted).
-- Team positions at the window's times are interpolated linearly from each robot's samples; NaN where
-  a robot has no sample within `max_gap_s` on both sides. The team is every robot with a sample in the
+- Team positions and headings at the window's times are interpolated linearly from each robot's
+  samples (headings unwrapped first, so a turn through ±180° interpolates the short way); NaN where a
+  robot has no sample within `max_gap_s` on both sides. The team is every robot with a sample in the
   window, in sysid order.
 - Memory is bounded: samples older than every robot's next window are dropped, and no ring holds more
   than `max_samples` (the oldest quarter goes first).
@@ -31,6 +32,7 @@ from bridge.window import Window
 COLUMNS = ("n", "e", "d", "vn", "ve", "vd", "heading", "battery", "roll", "pitch")
 EXTRA = ("battery", "roll", "pitch")
 _EXTRA_AT = {name: COLUMNS.index(name) for name in EXTRA}
+_HEADING_AT = 1 + COLUMNS.index("heading")  # column in a Track's buffer
 
 
 @dataclass(frozen=True)
@@ -211,56 +213,69 @@ class Windower:
         union = np.concatenate([r[:, 0] for r in rows])
         # Robots of one simulation (or a lockstep SITL) share sample instants: then each instant is
         # interpolated once and windows at the same instants share one array. Otherwise each window's
-        # team positions are a slice of one block. Either way (R, instants, 3), read-only.
+        # team positions are a slice of one block. Either way (R, instants, 3), and the headings
+        # (R, instants), read-only.
         times, at_time = np.unique(union, return_inverse=True)
         lockstep = 2 * len(times) <= len(union)
         if not lockstep:
             times = union
         team_pos = np.empty((len(team), len(times), 3))
+        team_hdg = np.empty((len(team), len(times)))
         for j, s in enumerate(team):
-            self._positions_at(self.tracks[s], times, t_start, t_end, team_pos[j])
-        team_pos.flags.writeable = False
+            self._state_at(self.tracks[s], times, t_start, t_end, team_pos[j], team_hdg[j])
+        _read_only(team_pos, team_hdg)
         slots = [self.slot_of(s) for s in team]
         slots_ned = None if all(x is None for x in slots) else np.array(
             [x if x is not None else (np.nan, np.nan, np.nan) for x in slots], dtype=float)
         if slots_ned is not None:
-            slots_ned.flags.writeable = False
-        shared: dict[bytes, np.ndarray] = {}
+            _read_only(slots_ned)
+        shared: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         out, at = [], 0
         for s, r in zip(emit, rows):
             if lockstep:
                 idx = at_time[at : at + len(r)]
                 key = idx.tobytes()
                 if key not in shared:
-                    shared[key] = team_pos[:, idx, :].transpose(1, 0, 2)
-                    shared[key].flags.writeable = False
-                team_view = shared[key]
+                    shared[key] = _read_only(team_pos[:, idx, :].transpose(1, 0, 2), team_hdg[:, idx].T)
+                team_view, hdg_view = shared[key]
             else:
-                team_view = team_pos[:, at : at + len(r), :].transpose(1, 0, 2)
+                team_view, hdg_view = _read_only(team_pos[:, at : at + len(r), :].transpose(1, 0, 2),
+                                                 team_hdg[:, at : at + len(r)].T)
             at += len(r)
             out.append(Window(
                 sysid=s, t_start=t_start, t_end=t_end, t=r[:, 0], pos_ned=r[:, 1:4], vel_ned=r[:, 4:7],
-                heading=r[:, 7], team_sysids=team, team_pos_ned=team_view,
+                heading=r[:, 7], team_sysids=team, team_pos_ned=team_view, team_heading=hdg_view,
                 slots_ned=slots_ned, extra={name: r[:, 1 + i] for name, i in _EXTRA_AT.items()}))
         self.emitted += len(out)
         return out
 
-    def _positions_at(self, tr: Track, u: np.ndarray, t_start: float, t_end: float, out: np.ndarray) -> None:
-        """Write tr's positions at times u (n,) into out (n, 3): linear between samples, NaN across
-        gaps longer than max_gap_s and outside the samples."""
+    def _state_at(self, tr: Track, u: np.ndarray, t_start: float, t_end: float,
+                  pos: np.ndarray, heading: np.ndarray) -> None:
+        """Write tr's positions (n, 3) and headings (n,) at times u (n,) into pos and heading: linear
+        between samples (headings unwrapped, the result wrapped to [-pi, pi)), NaN across gaps longer
+        than max_gap_s and outside the samples."""
         g = self.config.max_gap_s
         i0, i1 = tr.span(t_start - g, t_end + g)
         i1 = min(i1 + 1, tr.hi)
         tj = tr.buf[i0:i1, 0]
         if len(tj) == 0:
-            out[:] = np.nan
+            pos[:] = np.nan
+            heading[:] = np.nan
             return
         for c in range(3):
-            out[:, c] = np.interp(u, tj, tr.buf[i0:i1, 1 + c], left=np.nan, right=np.nan)
+            pos[:, c] = np.interp(u, tj, tr.buf[i0:i1, 1 + c], left=np.nan, right=np.nan)
+        h = tr.buf[i0:i1, _HEADING_AT]
+        known = np.isfinite(h)  # a robot may not report its heading (yet)
+        if known.any():
+            h = np.interp(u, tj[known], np.unwrap(h[known]), left=np.nan, right=np.nan)
+            heading[:] = (h + np.pi) % (2 * np.pi) - np.pi
+        else:
+            heading[:] = np.nan
         if len(tj) > 1 and (np.diff(tj) > g).any():
             idx = np.searchsorted(tj, u, side="right").clip(1, len(tj) - 1)
             gap = ((tj[idx] - tj[idx - 1]) > g) & (u != tj[idx - 1])  # a sample itself is known
-            out[gap] = np.nan
+            pos[gap] = np.nan
+            heading[gap] = np.nan
 
     def _trim(self, live: Collection[int]) -> None:
         """Drop samples no next window can use: a robot keeps what its own next window needs and
@@ -274,3 +289,10 @@ class Windower:
             if needed:
                 tr.drop_before(min(needed))
 
+
+
+def _read_only(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The arrays, made read-only: windows share them between listeners (and between windows)."""
+    for a in arrays:
+        a.flags.writeable = False
+    return arrays

@@ -100,6 +100,32 @@ def test_team_positions_are_nan_across_a_long_gap():
     assert np.isfinite(x.team_pos_ned[~gap, 1, :]).all() and np.isfinite(x.team_pos_ned[:, 0, :]).all()
 
 
+def test_team_headings_interpolate_the_short_way_and_are_shared_in_lockstep():
+    w = Windower(WindowConfig(max_gap_s=2.0))
+    out = []
+    for k in range(130):  # three robots in lockstep turning left through ±180°; robot 3 silent 4..7 s
+        t = T0 + k / 10
+        for s in (1, 2, 3):
+            if s == 3 and 4.0 <= k / 10 < 7.0:
+                continue
+            h = (np.pi - 0.5 + 0.1 * (k / 10) + np.pi) % (2 * np.pi) - np.pi  # wraps at t = 5 s
+            if w.add(s, t, row(k / 10, heading=h if k % 2 == 0 or s != 2 else np.nan)):
+                out += w.advance({1, 2, 3})
+    x = next(o for o in out if o.sysid == 1 and o.t_end == T0 + 11.0)
+    y = next(o for o in out if o.sysid == 2 and o.t_end == T0 + 11.0)
+    assert x.team_heading.shape == (len(x.t), 3)
+    assert x.team_heading is y.team_heading and x.team_pos_ned is y.team_pos_ned  # one array per instants
+    want = (np.pi - 0.5 + 0.1 * (x.t - T0) + np.pi) % (2 * np.pi) - np.pi
+    gap = (x.t > T0 + 3.9 + 1e-6) & (x.t < T0 + 7.0 - 1e-6)
+    # robot 2 reports a heading every other sample: the rest are interpolated, across the wrap too
+    np.testing.assert_allclose(x.team_heading[:, :2], np.stack([want, want], 1), atol=1e-9)
+    assert np.isnan(x.team_heading[gap, 2]).all()
+    np.testing.assert_allclose(x.team_heading[~gap, 2], want[~gap], atol=1e-9)
+    assert (x.team_heading[~gap] >= -np.pi).all() and (x.team_heading[~gap] < np.pi).all()
+    with pytest.raises(ValueError):
+        x.team_heading[0, 0] = 1.0  # read-only: listeners share it
+
+
 def test_too_few_samples_are_skipped_and_a_long_silence_starts_over():
     w = Windower(WindowConfig(min_samples=6))
     fly(w, [1], T0, T0 + 10.5)  # samples 0.0 .. 10.4
