@@ -290,7 +290,6 @@ class Windower:
                 tr.drop_before(min(needed))
 
 
-
 def _read_only(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
     """The arrays, made read-only: windows share them between listeners (and between windows)."""
     for a in arrays:

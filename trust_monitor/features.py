@@ -1,17 +1,51 @@
 """Trust features φ: pure functions over a window's arrays, a registry, and the feasible feature box.
 
-A feature turns one robot's window into one number. The default set is the paper's three:
+A feature turns one robot's window into one number. The live unit is the robot's window, and its
+features are measured **relative to a robust team reference**, so that a fault on one robot moves only
+that robot's features (feature set ``ROBOT_SET``, "robot-relative" v1). The default set is the paper's
+three:
 
-- ``avg_speed`` (m/s): mean of the 3-D speed |v| over the window's samples.
-- ``formation_error`` (m): RMS distance between the robot's offset from the team centroid and its
-  formation slot. The centroid at each time is the mean over the robots that have a sample then
-  (NaN-aware). The slots come from ``Window.slots_ned`` (NED offsets about the centroid, not rotating
-  with travel). **Fallback** when no slots are known: the slot is the robot's own mean offset over the
-  window, so the feature measures how steadily the robot keeps its place, not whether the place is right.
-- ``heading_variance`` (0..1): circular variance 1 - R of the heading, R = |mean(exp(i·heading))|.
+- ``avg_speed`` (m/s): mean of the robot's own 3-D speed |v| over the window's samples.
+- ``formation_error`` (m): RMS over the robot's samples of |p_i − slot_i − c|, where c(t) is the team
+  reference: a robust location of the team's slot-compensated positions p_j(t) − slot_j. At each instant
+  c is the mean of the *inliers*, the robots within max(1 m, 3·d_med) of the coordinate-wise median,
+  d_med being the median distance of the robots from that median. A healthy team has no outlier, so c is
+  the exact mean (the slots are about the centroid, and a wander that cancels over the team cancels in
+  c: a team all at ``TM_FORM_ERR`` e reads e); a robot that stalls, drifts, surges or jumps is excluded
+  and cannot drag the others. Why not the mean centroid: one stalled robot of six moved every other
+  robot's error by a sixth of its own (30–90 m); why not the median alone: it does not cancel the
+  healthy wander (a tight team would read noise of its own making).
+- ``heading_variance`` (0..1): circular variance 1 − |mean e^{iδ}| of the robot's heading deviation
+  δ(t) = heading_i(t) − h(t) from the team's reference heading h(t), the same robust location taken of
+  the robots' unit heading vectors (inliers within max(0.1, 3·d_med) of their coordinate-wise median,
+  h = direction of the inliers' mean vector). A formation turning a corner together keeps δ small; a
+  robot's sway still shows. Because h includes the robot's own heading, a team whose robots sway
+  independently reads about (1 − 1/n) of the raw circular variance (n robots; 0.83 for six).
 
-The team-level ψ (the paper's unit: one task trajectory of the whole team) aggregates each feature over
-the robots' windows at one time with the feature's own aggregate (mean, or RMS for a distance).
+**Fallbacks**, so a window with data never gives NaN:
+
+- A robot without a slot (``slots_ned`` None or its row NaN): its slot is estimated as its own mean
+  offset from c over the window, so its error measures how steadily it keeps its place in the team, not
+  whether the place is right (a stalled robot still reads high: the team leaves it). c is built from
+  the robots that have a slot; when none has one (or none of those has a sample), every slot is
+  estimated as the robot's mean offset from the coordinate-wise median of the raw positions first.
+- Fewer than 3 robots at an instant: c is the plain mean of those present (with two, a fault is
+  shared between them; a robot alone reads 0 for that instant: there is nothing to compare with).
+  Headings: with fewer than 3 team headings at an instant (or no ``team_heading`` in the window), δ is
+  the deviation from the robot's own centred 5 s moving circular mean (one sway period of the fake
+  SITL's ~0.2 Hz sway, so the sway is not averaged away; a 90° corner then adds about 0.05).
+
+Non-finite values come out only when a window has no data for a feature: no finite velocity
+(``avg_speed``), no finite position (``formation_error``), or no finite heading (``heading_variance``).
+The scorer treats a row with a non-finite value as ``no_data``.
+
+Cost: :func:`hop_features` computes the team reference once per shared team array (the windows of one
+hop in lockstep share ``team_pos_ned``), so a hop of R robots with T samples costs O(R·T) (the median
+adds a log R). :func:`window_features` is the same for one window.
+
+The team-level ψ (the paper's unit, ``TEAM_SET``: one task trajectory of the whole team) aggregates each
+feature over the robots' windows at one time with the feature's own aggregate (mean, or RMS for a
+distance).
 
 A user adds a feature with :func:`register_feature`; a model stores the names it was trained on.
 """
@@ -24,6 +58,12 @@ import numpy as np
 
 from bridge.window import Window
 
+MIN_TEAM = 3  # robots needed at an instant to tell one robot's fault from the team's
+INLIER_K = 3.0  # inliers: within INLIER_K median deviations of the median ...
+MIN_RADIUS_M = 1.0  # ... or within this (positions, m) ...
+MIN_RADIUS_UNIT = 0.1  # ... or this (unit heading vectors: a chord of 0.1 is about 5.7°)
+OWN_MEAN_S = 5.0  # the robot's own moving circular mean for headings, when the team is too small
+
 
 # ---------------------------------------------------------------- pure feature functions (arrays in)
 
@@ -33,30 +73,82 @@ def avg_speed(vel: np.ndarray) -> float:
     return _nanmean(speed)
 
 
-def formation_error(pos: np.ndarray, team_pos: np.ndarray, slot: np.ndarray | None) -> float:
-    """RMS deviation from the formation slot about the team centroid, m.
+def formation_error(pos: np.ndarray, ref: np.ndarray, slot: np.ndarray) -> float:
+    """RMS of |pos − slot − ref| over the instants where both are known, m.
 
-    pos (T, 3): the robot's positions; team_pos (T, R, 3): every robot's positions at the same times,
-    NaN where a robot has no sample (the robot itself is one of the R); slot (3,) the robot's offset
-    from the centroid in formation, or None for the fallback (the robot's own mean offset).
+    pos (T, 3): the robot's positions; ref (T, 3): the team reference c at the same times; slot (3,)
+    the robot's slot (known or estimated). NaN if no instant has both.
     """
-    pos = np.asarray(pos, dtype=float)
-    offset = pos - _centroid(np.asarray(team_pos, dtype=float))
-    offset = offset[np.isfinite(offset).all(axis=1)]
-    if len(offset) == 0:
-        return float("nan")
-    target = offset.mean(axis=0) if slot is None else np.asarray(slot, dtype=float)
-    return float(np.sqrt(np.mean(np.sum((offset - target) ** 2, axis=1))))
+    dev = np.asarray(pos, dtype=float) - np.asarray(slot, dtype=float) - np.asarray(ref, dtype=float)
+    dev = dev[np.isfinite(dev).all(axis=1)]
+    return float(np.sqrt(np.mean(np.sum(dev**2, axis=1)))) if len(dev) else float("nan")
 
 
-def heading_variance(heading: np.ndarray) -> float:
-    """heading (T,) rad -> circular variance 1 - R in [0, 1]; NaN samples are ignored."""
-    h = np.asarray(heading, dtype=float)
-    h = h[np.isfinite(h)]
-    if len(h) == 0:
+def circular_variance(angle: np.ndarray) -> float:
+    """angle (T,) rad -> circular variance 1 - R in [0, 1], R = |mean e^{i·angle}|; NaN ignored."""
+    a = np.asarray(angle, dtype=float)
+    a = a[np.isfinite(a)]
+    if len(a) == 0:
         return float("nan")
-    r = np.hypot(np.cos(h).mean(), np.sin(h).mean())
+    r = np.hypot(np.cos(a).mean(), np.sin(a).mean())
     return float(np.clip(1.0 - r, 0.0, 1.0))
+
+
+def heading_variance(heading: np.ndarray, ref: np.ndarray, t: np.ndarray) -> float:
+    """Circular variance of the heading's deviation from the team reference, 0..1.
+
+    heading (T,) rad; ref (T,) the team reference heading at the same times, NaN where the team is too
+    small (there the deviation is from the robot's own centred OWN_MEAN_S moving circular mean);
+    t (T,) s, increasing.
+    """
+    h = np.asarray(heading, dtype=float)
+    ref = np.asarray(ref, dtype=float)
+    own = ~np.isfinite(ref)
+    if own.any():
+        ref = np.where(own, moving_circular_mean(h, np.asarray(t, dtype=float), OWN_MEAN_S), ref)
+    return circular_variance(h - ref)
+
+
+def moving_circular_mean(angle: np.ndarray, t: np.ndarray, width_s: float) -> np.ndarray:
+    """angle (T,) rad at times t (T,) -> (T,) the circular mean of the angles within ±width_s/2 of
+    each time (NaN angles ignored; NaN where none is known). O(T) by cumulative sums."""
+    known = np.isfinite(angle)
+    c = np.concatenate([[0.0], np.cumsum(np.where(known, np.cos(angle), 0.0))])
+    s = np.concatenate([[0.0], np.cumsum(np.where(known, np.sin(angle), 0.0))])
+    lo = np.searchsorted(t, t - width_s / 2, side="left")
+    hi = np.searchsorted(t, t + width_s / 2, side="right")
+    cs, sn = c[hi] - c[lo], s[hi] - s[lo]
+    return np.where((cs != 0) | (sn != 0), np.arctan2(sn, cs), np.nan)
+
+
+def robust_location(x: np.ndarray, min_radius: float) -> np.ndarray:
+    """x (T, R, D), NaN where a robot has no value -> (T, D) the mean of the inliers at each instant.
+
+    Inliers: the robots within max(min_radius, INLIER_K · d_med) of the coordinate-wise median, d_med
+    the median distance of the robots from it. With fewer than MIN_TEAM robots at an instant, the mean
+    of those present; NaN where none is.
+    """
+    valid = np.isfinite(x).all(axis=-1)  # (T, R)
+    n = valid.sum(axis=1)  # (T,)
+    med = _nanmedian_robots(np.where(valid[..., None], x, np.nan), n)  # (T, D)
+    dist = np.linalg.norm(x - med[:, None, :], axis=-1)  # (T, R), NaN where not valid
+    d_med = _nanmedian_robots(dist[..., None], n)[:, 0]
+    keep = valid & ((dist <= np.maximum(min_radius, INLIER_K * d_med)[:, None]) | (n < MIN_TEAM)[:, None])
+    count = keep.sum(axis=1)
+    total = np.where(keep[..., None], x, 0.0).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return total / count[:, None]
+
+
+def _nanmedian_robots(x: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """x (T, R, D) NaN where absent, n (T,) how many are present -> (T, D) median over robots (NaN
+    where n is 0). NaN sorts last, so the median of the n present values sits at (n-1)//2 and n//2."""
+    xs = np.sort(x, axis=1)
+    lo = np.clip((n - 1) // 2, 0, None)[:, None, None]
+    hi = np.clip(n // 2, 0, x.shape[1] - 1)[:, None, None]
+    med = 0.5 * (np.take_along_axis(xs, lo, axis=1) + np.take_along_axis(xs, hi, axis=1))[:, 0]
+    med[n == 0] = np.nan
+    return med
 
 
 def _nanmean(x: np.ndarray) -> float:
@@ -64,13 +156,56 @@ def _nanmean(x: np.ndarray) -> float:
     return float(x.mean()) if len(x) else float("nan")
 
 
-def _centroid(team_pos: np.ndarray) -> np.ndarray:
-    """team_pos (T, R, 3) -> (T, 3) mean over the robots with a sample; NaN where none has one."""
-    valid = np.isfinite(team_pos).all(axis=-1, keepdims=True)  # (T, R, 1)
-    total = np.where(valid, team_pos, 0.0).sum(axis=1)
-    count = valid.sum(axis=1)
+# ---------------------------------------------------------------- the team reference
+
+@dataclass(frozen=True)
+class TeamReference:
+    """The robust team reference at one set of instants (shared by the windows at those instants)."""
+
+    pos: np.ndarray  # (T, 3) m, c(t): robust location of the slot-compensated positions
+    slots: np.ndarray  # (R, 3) m, each robot's slot: the known one, or the estimated fallback
+    estimated: np.ndarray  # (R,) bool, the slot is the fallback estimate
+    heading: np.ndarray  # (T,) rad, team reference heading; NaN where fewer than MIN_TEAM headings
+
+
+def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
+                   team_heading: np.ndarray | None = None) -> TeamReference:
+    """team_pos (T, R, 3) m, NaN where a robot has no sample; slots (R, 3) or None, NaN rows unknown;
+    team_heading (T, R) rad or None -> the TeamReference (see the module docstring)."""
+    team_pos = np.asarray(team_pos, dtype=float)
+    present = np.isfinite(team_pos).all(axis=-1)  # (T, R)
+    slotted = np.zeros(team_pos.shape[1], bool) if slots is None else np.isfinite(slots).all(axis=1)
+    slotted &= present.any(axis=0)  # a slot helps only with a sample
+    if slotted.any():
+        base, build = np.asarray(slots, dtype=float), slotted
+    else:  # no slot at all: each robot's mean offset from the raw median stands in for one
+        med = _nanmedian_robots(np.where(present[..., None], team_pos, np.nan), present.sum(axis=1))
+        base = _mean_offset(team_pos, med)
+        build = np.isfinite(base).all(axis=1)
+    compensated = np.where(build[None, :, None], team_pos - np.where(build[:, None], base, 0.0), np.nan)
+    c = robust_location(compensated, MIN_RADIUS_M)
+    used = np.where(slotted[:, None], base, _mean_offset(team_pos, c))
+    return TeamReference(pos=c, slots=used, estimated=~slotted, heading=_team_heading(team_heading, len(c)))
+
+
+def _mean_offset(team_pos: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """(T, R, 3), (T, 3) -> (R, 3) each robot's mean offset from ref where both are known (NaN if never)."""
+    off = team_pos - ref[:, None, :]
+    ok = np.isfinite(off).all(axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return total / count
+        return np.where(ok, off, 0.0).sum(axis=0) / ok.sum(axis=0)
+
+
+def _team_heading(team_heading: np.ndarray | None, t: int) -> np.ndarray:
+    """(T, R) rad or None -> (T,) the robust team heading; NaN where fewer than MIN_TEAM are known."""
+    if team_heading is None:
+        return np.full(t, np.nan)
+    h = np.asarray(team_heading, dtype=float)
+    unit = np.stack([np.cos(h), np.sin(h)], axis=-1)  # (T, R, 2), NaN where unknown
+    mean = robust_location(unit, MIN_RADIUS_UNIT)
+    out = np.arctan2(mean[:, 1], mean[:, 0])
+    out[np.isfinite(h).sum(axis=1) < MIN_TEAM] = np.nan
+    return out
 
 
 # ---------------------------------------------------------------- registry
@@ -89,18 +224,15 @@ def mean(values: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class FeatureSpec:
-    """One trust feature: how to compute it from a window, how to aggregate it over a team, its range."""
+    """One trust feature: how to compute it from a window (and the team reference of the window's
+    instants, computed once per hop), how to aggregate it over a team, its range."""
 
     name: str
     unit: str
-    of_window: Callable[[Window], float]
+    of_window: Callable[[Window, TeamReference], float]
     team_aggregate: Callable[[np.ndarray], float]
     low: float  # feasible range: what the vehicles can be made to produce (active learning's box)
     high: float
-
-
-def _slot(w: Window) -> np.ndarray | None:
-    return None if w.slots_ned is None else w.slots_ned[w.index]
 
 
 REGISTRY: dict[str, FeatureSpec] = {}
@@ -117,10 +249,11 @@ def register_feature(spec: FeatureSpec, *, replace: bool = False) -> None:
 
 # The default feasible feature box: the fake SITL's behaviour parameters cover it.
 for _spec in (
-    FeatureSpec("avg_speed", "m/s", lambda w: avg_speed(w.vel_ned), mean, 0.0, 12.0),
-    FeatureSpec("formation_error", "m", lambda w: formation_error(w.pos_ned, w.team_pos_ned, _slot(w)),
-                rms, 0.0, 15.0),
-    FeatureSpec("heading_variance", "1", lambda w: heading_variance(w.heading), mean, 0.0, 1.0),
+    FeatureSpec("avg_speed", "m/s", lambda w, ref: avg_speed(w.vel_ned), mean, 0.0, 12.0),
+    FeatureSpec("formation_error", "m",
+                lambda w, ref: formation_error(w.pos_ned, ref.pos, ref.slots[w.index]), rms, 0.0, 15.0),
+    FeatureSpec("heading_variance", "1", lambda w, ref: heading_variance(w.heading, ref.heading, w.t),
+                mean, 0.0, 1.0),
 ):
     register_feature(_spec)
 
@@ -167,14 +300,32 @@ def to_box_unit(psi: np.ndarray, names: Sequence[str] = DEFAULT_FEATURES) -> np.
 
 # ---------------------------------------------------------------- windows -> ψ
 
+def hop_features(windows: Sequence[Window], names: Sequence[str] = DEFAULT_FEATURES) -> np.ndarray:
+    """The robots' windows of one hop -> ψ (R, F), rows in the order of ``windows``.
+
+    The team reference is computed once per shared team array (windows at the same instants share
+    ``team_pos_ned``, ``team_heading`` and ``slots_ned``), so a hop in lockstep costs O(R·T).
+    """
+    fs = specs(names)
+    refs: dict[tuple[int, int, int], TeamReference] = {}  # by identity: the windows keep them alive
+    out = np.empty((len(windows), len(fs)))
+    for i, w in enumerate(windows):
+        key = (id(w.team_pos_ned), id(w.team_heading), id(w.slots_ned))
+        ref = refs.get(key)
+        if ref is None:
+            ref = refs[key] = team_reference(w.team_pos_ned, w.slots_ned, w.team_heading)
+        out[i] = [f.of_window(w, ref) for f in fs]
+    return out
+
+
 def window_features(window: Window, names: Sequence[str] = DEFAULT_FEATURES) -> np.ndarray:
-    """One robot's window -> ψ (F,) in the order of ``names``."""
-    return np.array([f.of_window(window) for f in specs(names)], dtype=float)
+    """One robot's window -> ψ (F,) in the order of ``names`` (as its row of :func:`hop_features`)."""
+    return hop_features([window], names)[0]
 
 
 def team_features(windows: Sequence[Window], names: Sequence[str] = DEFAULT_FEATURES) -> np.ndarray:
     """All robots' windows at one time -> the team-level ψ (F,): each feature aggregated over robots."""
     if not windows:
         raise ValueError("team_features needs at least one window")
-    per_robot = np.stack([window_features(w, names) for w in windows])  # (R, F)
+    per_robot = hop_features(windows, names)  # (R, F)
     return np.array([f.team_aggregate(per_robot[:, j]) for j, f in enumerate(specs(names))])
