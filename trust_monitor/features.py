@@ -330,9 +330,3 @@ def team_features(windows: Sequence[Window], names: Sequence[str] = DEFAULT_FEAT
     per_robot = hop_features(windows, names)  # (R, F)
     return np.array([f.team_aggregate(per_robot[:, j]) for j, f in enumerate(specs(names))])
 
-
-def hop_features(windows: Sequence[Window], names: Sequence[str] = DEFAULT_FEATURES) -> np.ndarray:
-    """All robots' windows of one hop -> ψ (R, F), rows in the order of ``windows``."""
-    if not windows:
-        return np.zeros((0, len(names)))
-    return np.stack([window_features(w, names) for w in windows])
