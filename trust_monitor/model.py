@@ -427,6 +427,11 @@ class STLModel:
         return float(self._net.log_beta.detach().exp().mean()) if self._net is not None else 1.0
 
     @property
+    def labelled_psi(self) -> np.ndarray:
+        """(N, F) the rated ψ task a was trained on (empty before fit_levels): what questions avoid."""
+        return np.zeros((0, len(self.features))) if self._ratings is None else self._ratings.psi
+
+    @property
     def version(self) -> str:
         """A short digest of the feature set, method and weights: names the model in trust records
         and in the provenance of feedback."""

@@ -29,9 +29,12 @@ class RunSummary:
     escalations: dict[int, dict] = field(default_factory=dict)  # id -> merged open/close
     questions: int = 0
     hops: int = 0
+    t_first: float | None = None  # team time of the first hop
 
     def on_trust(self, t: float, records: list[TrustRecord]) -> None:
         self.hops += 1
+        if self.t_first is None:
+            self.t_first = t
         for r in records:
             s = self.robots.setdefault(r.sysid, RobotSummary(r.sysid))
             s.states[r.state] = s.states.get(r.state, 0.0) + self.hop_s
@@ -63,8 +66,9 @@ class RunSummary:
         }
 
     def render(self, t0: float | None = None) -> str:
-        """A table per robot (seconds at each level) and the escalations, times relative to t0."""
-        t0 = t0 if t0 is not None else min((e["opened_t"] for e in self.escalations.values()), default=0.0)
+        """A table per robot (seconds at each level) and the escalations, times relative to t0 (default:
+        the first hop)."""
+        t0 = t0 if t0 is not None else (self.t_first or 0.0)
         lines = ["robot   " + "".join(f"{k:>8}" for k in LEVEL_KEYS) + "  no data   stale   escalations"]
         for sysid in sorted(self.robots):
             s = self.robots[sysid]
