@@ -258,8 +258,8 @@ class Ingest:
                 self._live.add(sysid)
             self._robot_event(sysid, "back")
         robot.messages += 1
-        if lost < 0:
-            self._note_evidence(sysid, now, "sequence numbers out of order")
+        if lost < 0 and stream.repeated_disorder:
+            self._note_evidence(sysid, now, "sequence numbers out of order, repeatedly")
         if msg is None:
             return
         mid = f.msgid

@@ -4,7 +4,9 @@
   its frames 0..255 per channel, and one vehicle heard on two links (its GCS and API streams) has two
   counters. A step of 1..127 past the expected number is that many frames lost; a repeat of the last
   number is a duplicate; a step back (128..254 ahead, modulo 256) is *disorder*: reordering, a
-  restarted sender, or two senders sharing one id. A robot's loss is summed over its compid-1 streams:
+  restarted sender, two senders sharing one id, or a burst of 128 or more lost frames (a sequence
+  number wraps at 256, so that gap reads as a step back); only a disorder within `REPEAT_FRAMES` of
+  the previous one counts as a sign of two senders. A robot's loss is summed over its compid-1 streams:
   `loss_pct = lost / (lost + received)`.
 - **Stale**: a robot not heard for `stale_s` of receive time (the bridge's wall clock, recorded with
   every chunk, so a replay reproduces it) is stale, and *back* when a frame arrives again. Staleness is
@@ -13,6 +15,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+REPEAT_FRAMES = 64  # a disorder this soon after another is evidence of two senders, not of a loss burst
 
 
 @dataclass(slots=True)
@@ -24,6 +28,8 @@ class StreamHealth:
     lost: int = 0
     duplicates: int = 0
     disorder: int = 0
+    repeated_disorder: bool = False  # the latest disorder came within REPEAT_FRAMES of the one before
+    _disorder_at: int = -(1 << 30)  # `received` at the latest disorder
 
     def frame(self, seq: int) -> int:
         """Count one frame: the number of frames lost before it, or -1 if it is out of order."""
@@ -40,6 +46,10 @@ class StreamHealth:
             self.lost += gap
             return gap
         self.disorder += 1
+        # One step back is what a burst of 128+ lost frames looks like too (sequence numbers wrap at
+        # 256); two senders sharing an id step back again and again.
+        self.repeated_disorder = self.received - self._disorder_at <= REPEAT_FRAMES
+        self._disorder_at = self.received
         return -1
 
 

@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 
 _MAX_DATAGRAMS = 512  # per read call, so one busy link cannot starve the others
 _READ_SIZE = 65536
+_RCVBUF = 4 << 20
 _FILE_BATCH = 256
 
 
@@ -120,6 +121,8 @@ class UdpLink(Link):
         super().__init__(name)
         self.listen = listen
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # room for bursts (a hundred vehicles, a busy process): the kernel caps it at rmem_max
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
         self.peers: dict[int, tuple[str, int]] = {}  # sysid -> address it last sent from
         self.last_peer: tuple[str, int] | None = None
         try:

@@ -117,3 +117,40 @@ def test_record_asks_for_the_slots_so_a_replay_of_its_file_has_them(tmp_path):
     for sysid, robot in ing.robots.items():
         assert robot.slot_ned is not None, f"uav{sysid} has no slot in the replay"
         assert robot.slot_ned == pytest.approx(tuple(expected[sysid - 1]), abs=1e-3)
+
+
+def _heartbeats(ing, vehicles, seconds: float, drop=lambda k: False, hz: float = 20.0):
+    """Feed `hz` heartbeats a second from each SimVehicle; frames k where drop(k) is true are lost."""
+    from bridge.bench_ingest import START_UNIX_S as T0
+    from bridge.frames import RawChunk
+
+    k = 0
+    for step in range(int(seconds * hz)):
+        for v in vehicles:
+            data = v.heartbeat()
+            if not drop(k):
+                ing.feed(RawChunk("udpin:127.0.0.1:14540", int((T0 + step / hz) * NS), data))
+            k += 1
+
+
+def test_bursts_of_128_lost_frames_are_loss_not_two_vehicles_sharing_an_id():
+    """A gap of 128+ frames wraps the 8-bit sequence and reads as a step back: one is a burst."""
+    from bridge.bench_ingest import SimVehicle
+
+    ing, got = Ingest(), Hops()
+    ing.listeners.append(got)
+    # every 3 s a burst of 150 frames is lost (what a stalled reader at a 50x speed-up loses)
+    _heartbeats(ing, [SimVehicle(1)], 30.0, drop=lambda k: k % 300 >= 150, hz=100.0)
+    assert ing.health.streams[("udpin:127.0.0.1:14540", 1, 1)].disorder >= 9
+    assert (1, "conflict") not in got.events and not ing.robots[1].conflict
+
+
+def test_two_senders_interleaving_one_id_are_still_a_conflict():
+    from bridge.bench_ingest import SimVehicle
+
+    ing, got = Ingest(), Hops()
+    ing.listeners.append(got)
+    a, b = SimVehicle(3), SimVehicle(3)
+    b.mav.seq = 100  # same id, same type, same clock: only the sequence numbers tell them apart
+    _heartbeats(ing, [a, b], 5.0)
+    assert (3, "conflict") in got.events and ing.robots[3].conflict

@@ -65,7 +65,8 @@ def fly(flight: Flight, listeners: Callable[[Ingest], Sequence] = lambda ingest:
     ingest = Ingest(config)
     chunks: list[RawChunk] | None = [] if keep_chunks else None
     sender = Sender(links, on_tx=chunks.append if keep_chunks else None)
-    ingest.listeners += [Guidance(sender, ingest.robots), *listeners(ingest)]
+    ingest.listeners.append(Guidance(sender, ingest.robots))
+    ingest.listeners += listeners(ingest)
     with tempfile.TemporaryDirectory() as tmp:
         truth_path = Path(tmp) / "truth.jsonl"
         cfg = SitlConfig(vehicles=flight.vehicles, seed=flight.seed, scenario=flight.scenario(),
