@@ -133,7 +133,7 @@ def test_one_model_call_per_hop_and_non_finite_features_are_no_data(hops):
         scorer.on_hop(t, ws)
     assert len(calls) == 5  # one call per hop, whatever the number of robots
     assert all(n == len(ws) * 4 for n, (_, ws) in zip(calls, windows[:5]))  # rows + one variant per feature
-    t, ws = windows[0]
+    t, ws = windows[5]
     bad = ws[0].__class__(**{**ws[0].__dict__, "vel_ned": np.full_like(ws[0].vel_ned, np.nan)})
     scorer.on_hop(t, [bad, *ws[1:]])
     rec = next(r for r in out[-1] if r.sysid == bad.sysid)

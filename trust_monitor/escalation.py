@@ -103,8 +103,11 @@ class EscalationPolicy:
     _opened_at: deque = field(default_factory=deque)  # team times of recent opens (rate limit)
     _next_id: int = 1
 
-    def on_hop(self, t: float, records: list[TrustRecord]) -> list[dict]:
-        """One hop's records -> the escalation events (closes first, then opens), in order."""
+    def on_hop(self, t: float, records: list[TrustRecord], now: float | None = None) -> list[dict]:
+        """One hop's records -> the escalation events (closes first, then opens), in order. `now`: the
+        team time at which the hop became known (default `t`; later when a silent robot held the
+        team's windows back): the events' `opened_t` / `closed_t`."""
+        now = t if now is None else max(now, t)
         events, candidates = [], []
         for r in records:
             robot = self._robots.setdefault(r.sysid, _Robot())
@@ -114,23 +117,23 @@ class EscalationPolicy:
                 how = self._close_how(robot, r, esc, t)
                 if how is not None:
                     del self.open[r.sysid]
-                    esc.closed_t, esc.how = t, how
+                    esc.closed_t, esc.how = now, how
                     robot.low_hops = 0
                     events.append(esc.event())
                 continue
             reason = self._reason(robot, r)
             if reason is not None:
                 candidates.append((SEVERITY[reason], r.trust if r.trust is not None else 0.0, r.sysid, reason, r))
-        while self._opened_at and self._opened_at[0] <= t - self.config.burst_s:
+        while self._opened_at and self._opened_at[0] <= now - self.config.burst_s:
             self._opened_at.popleft()
         for _, _, sysid, reason, r in sorted(candidates):
             if len(self._opened_at) >= self.config.burst:
                 break  # the rest wait: still candidates at the next hop if their condition holds
-            esc = Escalation(self._next_id, sysid, reason, t, r.trust, r.level,
+            esc = Escalation(self._next_id, sysid, reason, now, r.trust, r.level,
                              r.driver if reason == "low_trust" else None)
             self._next_id += 1
             self.open[sysid] = esc
-            self._opened_at.append(t)
+            self._opened_at.append(now)
             events.append(esc.event())
         return events
 

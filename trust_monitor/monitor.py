@@ -59,7 +59,7 @@ class TrustMonitor:
         self.last_hop = t
         for r in records:
             self.latest[r.sysid] = r
-        events = self.policy.on_hop(t, records)
+        events = self.policy.on_hop(t, records, now=self.ingest.team_now_s)
         expired = self.questions.expire(t)
         asked = self.questions.on_hop(t, records, set(self.policy.open))
         for sink in self.sinks:

@@ -15,9 +15,11 @@ box are clipped to it for the model (it never saw anything outside), and kept as
 record.
 
 The state says what the robot is doing, from its last heartbeat and landed state: ``flying`` (armed,
-in the air, in a task mode: PX4 Mission/Offboard, ArduPilot Auto/Guided), ``commanded`` (in the air
-in any other mode: Hold, Return, Land, Takeoff...), ``grounded`` (disarmed or on the ground),
-``stale`` (link lost), ``no_data``. Everything here is a function of the windows and of the robots'
+in the air, in a task mode: PX4 Mission/Offboard, ArduPilot Auto/Guided, for at least ``settle_s``),
+``commanded`` (in the air in any other mode: Hold, Return, Land, Takeoff...; and for the first
+``settle_s`` in the task, while it climbs and joins or rejoins the formation: robots turn and close up
+then, which is not a fault), ``grounded`` (disarmed or on the ground), ``stale`` (link lost),
+``no_data``. Everything here is a function of the windows and of the robots'
 state when the hop is cut, so a replay gives the live run's records exactly.
 """
 from __future__ import annotations
@@ -83,7 +85,8 @@ def trust_topic(sysid: int) -> str:
 
 
 def robot_state(robot) -> str:
-    """A bridge RobotState -> flying | commanded | grounded | stale (see the module docstring)."""
+    """A bridge RobotState -> flying | commanded | grounded | stale, as its last heartbeat and landed
+    state say (the Scorer adds the settling time after a robot joins the task)."""
     if robot.link.stale:
         return "stale"
     if not robot.armed or robot.landed_state == "ON_GROUND":
@@ -100,7 +103,7 @@ class Scorer:
     on `feature_set` (refused at construction otherwise)."""
 
     def __init__(self, model, robots: dict, on_records: Callable[[float, list[TrustRecord]], None],
-                 feature_set: FeatureSet = ROBOT_SET):
+                 feature_set: FeatureSet = ROBOT_SET, settle_s: float = 15.0):
         model.check_feature_set(feature_set)
         self.model = model
         self.robots = robots
@@ -111,6 +114,10 @@ class Scorer:
         self.model_id = model.version
         self.hops = 0
         self.rows_scored = 0
+        self.late = 0  # windows that came after a later record of their robot (dropped)
+        self._last_t: dict[int, float] = {}  # sysid -> team time of its latest record
+        self.settle_s = settle_s
+        self._task_since: dict[int, float] = {}  # sysid -> first hop of its current spell in the task
 
     def set_model(self, model) -> None:
         """Swap in a retrained model (same feature set); the next hop uses it."""
@@ -122,9 +129,14 @@ class Scorer:
         self.on_records(t_end, self.score(t_end, windows))
 
     def score(self, t_end: float, windows: Sequence[Window]) -> list[TrustRecord]:
+        """One hop -> its records, sysid order. Each robot's records go forward in time: a window of a
+        robot that already has a record at or after its end is dropped (counted in `late`)."""
+        fresh = [w for w in windows if w.t_end > self._last_t.get(w.sysid, -np.inf)]
+        self.late += len(windows) - len(fresh)
+        windows = fresh
         psi = hop_features(windows, self.names)  # (R, F), as measured
         clipped = np.clip(psi, self.low, self.high)  # what the model sees
-        states = [robot_state(self.robots[w.sysid]) for w in windows]
+        states = [self._state(w.sysid, t_end) for w in windows]
         finite = np.isfinite(psi).all(axis=1)
         trust = lower = upper = np.zeros(0)
         drivers: list[str | None] = [None] * len(windows)
@@ -149,13 +161,28 @@ class Scorer:
                 records[w.sysid] = TrustRecord(trust=None, level=None, lower=None, upper=None,
                                                state="no_data", **common)
         for sysid, robot in self.robots.items():
-            if sysid not in records:
+            # no window in this batch: stale or no data, unless the robot is stale but its samples
+            # reach the hop (its last windows come in a batch of their own)
+            if sysid not in records and t_end > self._last_t.get(sysid, -np.inf) \
+                    and not (robot.link.stale and robot.team_time_s >= t_end):
                 records[sysid] = TrustRecord(
                     t=t_end, sysid=sysid, trust=None, level=None, lower=None, upper=None, features={},
                     state="stale" if robot.link.stale else "no_data", model=self.model_id,
                     battery=_finite_or_none(robot.battery_remaining), battery_state=robot.battery_charge_state)
         self.rows_scored += int(finite.sum())
+        for sysid in records:
+            self._last_t[sysid] = t_end
         return [records[s] for s in sorted(records)]
+
+    def _state(self, sysid: int, t: float) -> str:
+        """The robot's state at hop t: `flying` only once it has flown the task for `settle_s`
+        (taking off and joining the formation, or rejoining after a hold, is not flying the task yet)."""
+        state = robot_state(self.robots[sysid])
+        if state != "flying":
+            self._task_since.pop(sysid, None)
+            return state
+        since = self._task_since.setdefault(sysid, t)
+        return "flying" if t - since >= self.settle_s else "commanded"
 
     def _predict(self, clipped: np.ndarray, states: list[str]):
         """clipped (N, F) finite rows in the box -> trust, lower, upper (N,) and each row's driver,

@@ -137,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"watching {source} with model {model.version}; recording to {out} (Ctrl-C to stop)",
                   file=sys.stderr)
             run_summary, why = session.run(args.duration)
+            session.ingest.finish()  # the last windows are scored too, as a replay of the file scores them
             recorder = session.recorder
     except LinkError as err:
         print(f"error: {err}", file=sys.stderr)
