@@ -122,22 +122,29 @@ def moving_circular_mean(angle: np.ndarray, t: np.ndarray, width_s: float) -> np
 
 
 def robust_location(x: np.ndarray, min_radius: float) -> np.ndarray:
-    """x (T, R, D), NaN where a robot has no value -> (T, D) the mean of the inliers at each instant.
+    """x (T, R, D), NaN where a robot has no value -> (T, D) the weighted mean of the inliers at each
+    instant.
 
-    Inliers: the robots within max(min_radius, INLIER_K · d_med) of the coordinate-wise median, d_med
-    the median distance of the robots from it. With fewer than MIN_TEAM robots at an instant, the mean
-    of those present; NaN where none is.
+    Distances are taken from the coordinate-wise median at each instant; the radius is
+    max(min_radius, INLIER_K · the median of those distances over the whole window). A robot within the
+    radius has weight 1, beyond twice the radius 0, linearly in between (so a robot crossing the radius
+    does not make the reference jump); the median where every robot is beyond. With fewer than
+    MIN_TEAM robots at an instant, the plain mean of those present; NaN where none is.
     """
     valid = np.isfinite(x).all(axis=-1)  # (T, R)
     n = valid.sum(axis=1)  # (T,)
     med = _nanmedian_robots(np.where(valid[..., None], x, np.nan), n)  # (T, D)
     dist = np.linalg.norm(x - med[:, None, :], axis=-1)  # (T, R), NaN where not valid
-    d_med = _nanmedian_robots(dist[..., None], n)[:, 0]
-    keep = valid & ((dist <= np.maximum(min_radius, INLIER_K * d_med)[:, None]) | (n < MIN_TEAM)[:, None])
-    count = keep.sum(axis=1)
-    total = np.where(keep[..., None], x, 0.0).sum(axis=1)
+    # one radius for the whole window, from every robot-instant: an instant's own median distance
+    # flickers (three robots of a swaying team can be close together at one instant)
+    pooled = dist[valid & (n >= MIN_TEAM)[:, None]]
+    radius = max(min_radius, INLIER_K * float(np.median(pooled))) if len(pooled) else min_radius
+    weight = np.where(n[:, None] < MIN_TEAM, 1.0, np.clip(2.0 - dist / radius, 0.0, 1.0))
+    weight = np.where(valid, weight, 0.0)
+    total = (weight[..., None] * np.where(valid[..., None], x, 0.0)).sum(axis=1)
+    w = weight.sum(axis=1)[:, None]
     with np.errstate(invalid="ignore", divide="ignore"):
-        return total / count[:, None]
+        return np.where(w > 0, total / w, med)  # every robot far out at one instant: the median
 
 
 def _nanmedian_robots(x: np.ndarray, n: np.ndarray) -> np.ndarray:

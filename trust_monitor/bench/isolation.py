@@ -14,6 +14,7 @@ circular heading variance they replace, computed from the same windows.
 from __future__ import annotations
 
 import argparse
+import socket
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -52,7 +53,10 @@ def fly(faults: Sequence[str] = (), until_s: float = 60.0, *, seed: int = 0, veh
             windows.append(w)
 
     with LinkSet([open_link("udpin:127.0.0.1:0")]) as links:
-        port = next(iter(links.links.values())).local_port
+        link = next(iter(links.links.values()))
+        # room for a burst of a high speed-up while this thread shares the CPU (the kernel caps it)
+        link.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        port = link.local_port
         ingest = Ingest(IngestConfig(slots=slots))
         ingest.listeners += [Guidance(Sender(links), ingest.robots, ask_slots=slots is None), Collect()]
         cfg = SitlConfig(vehicles=vehicles, seed=seed, speedup=speedup, api_port=port, api_ports=1,
@@ -63,6 +67,9 @@ def fly(faults: Sequence[str] = (), until_s: float = 60.0, *, seed: int = 0, veh
             while sim.sim_time < until_s:
                 for chunk in links.read(0.05):
                     ingest.feed(chunk)
+        # the end of the flight: cut what the samples cover (a silent robot holds the team's windows
+        # until it goes stale, 3 s of receive time, which at a high speed-up is longer than the flight)
+        ingest.finish()
     return Flight(windows, scenario.epoch_unix, route)
 
 
