@@ -141,7 +141,8 @@ def turning_team(jitter: float = 0.0, robots: int = 6) -> np.ndarray:
 def test_a_team_turning_together_keeps_heading_variance_low_and_one_robots_sway_shows():
     team, headings = formation_flight(), turning_team()
     assert F.circular_variance(headings[:, 0]) > 0.1  # the raw definition flags the turn
-    np.testing.assert_allclose(psi(team, team_heading=headings)[:, 2], 0.0, atol=1e-12)
+    together = psi(team, team_heading=headings)[:, 2]
+    assert together.max() < 0.01  # what is left: the turn against its 3 s smoothing
     headings[:, 4] += 1.5 * np.sin(2 * np.pi * 0.2 * T)  # robot 4 sways wildly
     got = psi(team, team_heading=headings)
     assert got[4, 2] > 0.4 and np.delete(got[:, 2], 4).max() < 0.01

@@ -62,7 +62,8 @@ MIN_TEAM = 3  # robots needed at an instant to tell one robot's fault from the t
 INLIER_K = 3.0  # inliers: within INLIER_K median deviations of the median ...
 MIN_RADIUS_M = 1.0  # ... or within this (positions, m) ...
 MIN_RADIUS_UNIT = 0.1  # ... or this (unit heading vectors: a chord of 0.1 is about 5.7°)
-OWN_MEAN_S = 5.0  # the robot's own moving circular mean for headings, when the team is too small
+COURSE_S = 3.0  # the team's course: its robust mean heading smoothed over this (centred) ...
+OWN_COURSE_S = 5.0  # ... or, with fewer than MIN_TEAM headings, the robot's own heading over this
 
 
 # ---------------------------------------------------------------- pure feature functions (arrays in)
@@ -94,19 +95,19 @@ def circular_variance(angle: np.ndarray) -> float:
     return float(np.clip(1.0 - r, 0.0, 1.0))
 
 
-def heading_variance(heading: np.ndarray, ref: np.ndarray, t: np.ndarray) -> float:
-    """Circular variance of the heading's deviation from the team reference, 0..1.
+def heading_variance(heading: np.ndarray, course: np.ndarray, t: np.ndarray) -> float:
+    """Circular variance of the heading's deviation from the team's course, 0..1.
 
-    heading (T,) rad; ref (T,) the team reference heading at the same times, NaN where the team is too
-    small (there the deviation is from the robot's own centred OWN_MEAN_S moving circular mean);
+    heading (T,) rad; course (T,) the team's course at the same times (TeamReference.heading), NaN
+    where unknown: there the robot's own centred OWN_COURSE_S moving circular mean stands in;
     t (T,) s, increasing.
     """
     h = np.asarray(heading, dtype=float)
-    ref = np.asarray(ref, dtype=float)
-    own = ~np.isfinite(ref)
+    course = np.asarray(course, dtype=float)
+    own = ~np.isfinite(course)
     if own.any():
-        ref = np.where(own, moving_circular_mean(h, np.asarray(t, dtype=float), OWN_MEAN_S), ref)
-    return circular_variance(h - ref)
+        course = np.where(own, moving_circular_mean(h, np.asarray(t, dtype=float), OWN_COURSE_S), course)
+    return circular_variance(h - course)
 
 
 def moving_circular_mean(angle: np.ndarray, t: np.ndarray, width_s: float) -> np.ndarray:
@@ -172,13 +173,13 @@ class TeamReference:
     pos: np.ndarray  # (T, 3) m, c(t): robust location of the slot-compensated positions
     slots: np.ndarray  # (R, 3) m, each robot's slot: the known one, or the estimated fallback
     estimated: np.ndarray  # (R,) bool, the slot is the fallback estimate
-    heading: np.ndarray  # (T,) rad, team reference heading; NaN where fewer than MIN_TEAM headings
+    heading: np.ndarray  # (T,) rad, the team's course (smoothed robust heading); NaN where unknown
 
 
 def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
-                   team_heading: np.ndarray | None = None) -> TeamReference:
+                   team_heading: np.ndarray | None = None, t: np.ndarray | None = None) -> TeamReference:
     """team_pos (T, R, 3) m, NaN where a robot has no sample; slots (R, 3) or None, NaN rows unknown;
-    team_heading (T, R) rad or None -> the TeamReference (see the module docstring)."""
+    team_heading (T, R) rad or None, at times t (T,) s -> the TeamReference (see the module docstring)."""
     team_pos = np.asarray(team_pos, dtype=float)
     present = np.isfinite(team_pos).all(axis=-1)  # (T, R)
     slotted = np.zeros(team_pos.shape[1], bool) if slots is None else np.isfinite(slots).all(axis=1)
@@ -192,7 +193,7 @@ def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
     compensated = np.where(build[None, :, None], team_pos - np.where(build[:, None], base, 0.0), np.nan)
     c = robust_location(compensated, MIN_RADIUS_M)
     used = np.where(slotted[:, None], base, _mean_offset(team_pos, c))
-    return TeamReference(pos=c, slots=used, estimated=~slotted, heading=_team_heading(team_heading, len(c)))
+    return TeamReference(pos=c, slots=used, estimated=~slotted, heading=_team_course(team_heading, t, len(c)))
 
 
 def _mean_offset(team_pos: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -203,16 +204,21 @@ def _mean_offset(team_pos: np.ndarray, ref: np.ndarray) -> np.ndarray:
         return np.where(ok, off, 0.0).sum(axis=0) / ok.sum(axis=0)
 
 
-def _team_heading(team_heading: np.ndarray | None, t: int) -> np.ndarray:
-    """(T, R) rad or None -> (T,) the robust team heading; NaN where fewer than MIN_TEAM are known."""
-    if team_heading is None:
-        return np.full(t, np.nan)
+def _team_course(team_heading: np.ndarray | None, t: np.ndarray | None, n: int) -> np.ndarray:
+    """(T, R) rad at times t (T,), or None -> (T,) the team's course: the robust mean direction of the
+    robots' headings at each instant, smoothed by a centred COURSE_S moving circular mean (the
+    teammates' sways average out, a turn of the whole team stays); NaN where fewer than MIN_TEAM
+    headings are known."""
+    if team_heading is None or t is None:
+        return np.full(n, np.nan)
     h = np.asarray(team_heading, dtype=float)
+    few = np.isfinite(h).sum(axis=1) < MIN_TEAM
     unit = np.stack([np.cos(h), np.sin(h)], axis=-1)  # (T, R, 2), NaN where unknown
     mean = robust_location(unit, MIN_RADIUS_UNIT)
-    out = np.arctan2(mean[:, 1], mean[:, 0])
-    out[np.isfinite(h).sum(axis=1) < MIN_TEAM] = np.nan
-    return out
+    course = np.where(few, np.nan, np.arctan2(mean[:, 1], mean[:, 0]))
+    course = moving_circular_mean(course, np.asarray(t, dtype=float), COURSE_S)
+    course[few] = np.nan
+    return course
 
 
 # ---------------------------------------------------------------- registry
@@ -320,7 +326,7 @@ def hop_features(windows: Sequence[Window], names: Sequence[str] = DEFAULT_FEATU
         key = (id(w.team_pos_ned), id(w.team_heading), id(w.slots_ned))
         ref = refs.get(key)
         if ref is None:
-            ref = refs[key] = team_reference(w.team_pos_ned, w.slots_ned, w.team_heading)
+            ref = refs[key] = team_reference(w.team_pos_ned, w.slots_ned, w.team_heading, w.t)
         out[i] = [f.of_window(w, ref) for f in fs]
     return out
 
