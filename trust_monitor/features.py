@@ -7,20 +7,24 @@ three:
 
 - ``avg_speed`` (m/s): mean of the robot's own 3-D speed |v| over the window's samples.
 - ``formation_error`` (m): RMS over the robot's samples of |p_i − slot_i − c|, where c(t) is the team
-  reference: a robust location of the team's slot-compensated positions p_j(t) − slot_j. At each instant
-  c is the mean of the *inliers*, the robots within max(1 m, 3·d_med) of the coordinate-wise median,
-  d_med being the median distance of the robots from that median. A healthy team has no outlier, so c is
-  the exact mean (the slots are about the centroid, and a wander that cancels over the team cancels in
-  c: a team all at ``TM_FORM_ERR`` e reads e); a robot that stalls, drifts, surges or jumps is excluded
-  and cannot drag the others. Why not the mean centroid: one stalled robot of six moved every other
-  robot's error by a sixth of its own (30–90 m); why not the median alone: it does not cancel the
-  healthy wander (a tight team would read noise of its own making).
+  reference: a robust location of the team's slot-compensated positions p_j(t) − slot_j. At each
+  instant c is a weighted mean: weight 1 for the robots within a radius of the coordinate-wise median,
+  0 beyond twice the radius, linear between; the radius is max(1 m, 3 × the median distance from the
+  median over all robot-instants of the window). A healthy team has no robot out, so c is the exact
+  mean (the slots are about the centroid, and a wander that cancels over the team cancels in c: a team
+  all at ``TM_FORM_ERR`` e reads e); a robot that stalls, drifts, surges or jumps is left out and cannot
+  drag the others. Why not the mean centroid: one stalled robot of six moved every other robot's error
+  by a sixth of its own (30–90 m); why not the median alone: it does not cancel the healthy wander (a
+  tight team would read noise of its own making); why one radius per window and the taper: a radius
+  per instant, and a hard cut, made the reference jump whenever a robot crossed it.
 - ``heading_variance`` (0..1): circular variance 1 − |mean e^{iδ}| of the robot's heading deviation
-  δ(t) = heading_i(t) − h(t) from the team's reference heading h(t), the same robust location taken of
-  the robots' unit heading vectors (inliers within max(0.1, 3·d_med) of their coordinate-wise median,
-  h = direction of the inliers' mean vector). A formation turning a corner together keeps δ small; a
-  robot's sway still shows. Because h includes the robot's own heading, a team whose robots sway
-  independently reads about (1 − 1/n) of the raw circular variance (n robots; 0.83 for six).
+  δ(t) = heading_i(t) − h(t) from the team's course h(t): the same robust location taken of the robots'
+  unit heading vectors (radius at least 0.1, about 6°), its direction, smoothed by a centred 3 s moving
+  circular mean. A formation turning a corner together keeps δ small (a 90° turn in 2 s adds about
+  0.005 to 0.03); a robot's own sway shows in full, and the teammates' sways, averaged over the robots
+  and over 3 s, hardly enter (the fake SITL's sway is 0.2 Hz). Why not the raw circular variance: every
+  corner read as erratic heading (0.15 for every robot); why not the unsmoothed team mean: the teammates'
+  sways entered every robot's value, so one robot dropping out or going erratic moved the others.
 
 **Fallbacks**, so a window with data never gives NaN:
 
@@ -31,9 +35,9 @@ three:
   estimated as the robot's mean offset from the coordinate-wise median of the raw positions first.
 - Fewer than 3 robots at an instant: c is the plain mean of those present (with two, a fault is
   shared between them; a robot alone reads 0 for that instant: there is nothing to compare with).
-  Headings: with fewer than 3 team headings at an instant (or no ``team_heading`` in the window), δ is
-  the deviation from the robot's own centred 5 s moving circular mean (one sway period of the fake
-  SITL's ~0.2 Hz sway, so the sway is not averaged away; a 90° corner then adds about 0.05).
+  Headings: with fewer than 3 team headings at an instant (or no ``team_heading`` in the window), h is
+  the robot's own centred 5 s moving circular mean (a full period of the fake SITL's sway, so the sway
+  is not averaged away; a 90° corner then adds about 0.02 to 0.07).
 
 Non-finite values come out only when a window has no data for a feature: no finite velocity
 (``avg_speed``), no finite position (``formation_error``), or no finite heading (``heading_variance``).
@@ -59,7 +63,7 @@ import numpy as np
 from bridge.window import Window
 
 MIN_TEAM = 3  # robots needed at an instant to tell one robot's fault from the team's
-INLIER_K = 3.0  # inliers: within INLIER_K median deviations of the median ...
+INLIER_K = 3.0  # full weight within INLIER_K x the median distance from the median ...
 MIN_RADIUS_M = 1.0  # ... or within this (positions, m) ...
 MIN_RADIUS_UNIT = 0.1  # ... or this (unit heading vectors: a chord of 0.1 is about 5.7°)
 COURSE_S = 3.0  # the team's course: its robust mean heading smoothed over this (centred) ...
