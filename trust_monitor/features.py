@@ -7,20 +7,24 @@ three:
 
 - ``avg_speed`` (m/s): mean of the robot's own 3-D speed |v| over the window's samples.
 - ``formation_error`` (m): RMS over the robot's samples of |p_i − slot_i − c|, where c(t) is the team
-  reference: a robust location of the team's slot-compensated positions p_j(t) − slot_j. At each instant
-  c is the mean of the *inliers*, the robots within max(1 m, 3·d_med) of the coordinate-wise median,
-  d_med being the median distance of the robots from that median. A healthy team has no outlier, so c is
-  the exact mean (the slots are about the centroid, and a wander that cancels over the team cancels in
-  c: a team all at ``TM_FORM_ERR`` e reads e); a robot that stalls, drifts, surges or jumps is excluded
-  and cannot drag the others. Why not the mean centroid: one stalled robot of six moved every other
-  robot's error by a sixth of its own (30–90 m); why not the median alone: it does not cancel the
-  healthy wander (a tight team would read noise of its own making).
+  reference: a robust location of the team's slot-compensated positions p_j(t) − slot_j. At each
+  instant c is a weighted mean: weight 1 for the robots within a radius of the coordinate-wise median,
+  0 beyond twice the radius, linear between; the radius is max(1 m, 3 × the median distance from the
+  median over all robot-instants of the window). A healthy team has no robot out, so c is the exact
+  mean (the slots are about the centroid, and a wander that cancels over the team cancels in c: a team
+  all at ``TM_FORM_ERR`` e reads e); a robot that stalls, drifts, surges or jumps is left out and cannot
+  drag the others. Why not the mean centroid: one stalled robot of six moved every other robot's error
+  by a sixth of its own (30–90 m); why not the median alone: it does not cancel the healthy wander (a
+  tight team would read noise of its own making); why one radius per window and the taper: a radius
+  per instant, and a hard cut, made the reference jump whenever a robot crossed it.
 - ``heading_variance`` (0..1): circular variance 1 − |mean e^{iδ}| of the robot's heading deviation
-  δ(t) = heading_i(t) − h(t) from the team's reference heading h(t), the same robust location taken of
-  the robots' unit heading vectors (inliers within max(0.1, 3·d_med) of their coordinate-wise median,
-  h = direction of the inliers' mean vector). A formation turning a corner together keeps δ small; a
-  robot's sway still shows. Because h includes the robot's own heading, a team whose robots sway
-  independently reads about (1 − 1/n) of the raw circular variance (n robots; 0.83 for six).
+  δ(t) = heading_i(t) − h(t) from the team's course h(t): the same robust location taken of the robots'
+  unit heading vectors (radius at least 0.1, about 6°), its direction, smoothed by a centred 3 s moving
+  circular mean. A formation turning a corner together keeps δ small (a 90° turn in 2 s adds about
+  0.005 to 0.03); a robot's own sway shows in full, and the teammates' sways, averaged over the robots
+  and over 3 s, hardly enter (the fake SITL's sway is 0.2 Hz). Why not the raw circular variance: every
+  corner read as erratic heading (0.15 for every robot); why not the unsmoothed team mean: the teammates'
+  sways entered every robot's value, so one robot dropping out or going erratic moved the others.
 
 **Fallbacks**, so a window with data never gives NaN:
 
@@ -31,9 +35,9 @@ three:
   estimated as the robot's mean offset from the coordinate-wise median of the raw positions first.
 - Fewer than 3 robots at an instant: c is the plain mean of those present (with two, a fault is
   shared between them; a robot alone reads 0 for that instant: there is nothing to compare with).
-  Headings: with fewer than 3 team headings at an instant (or no ``team_heading`` in the window), δ is
-  the deviation from the robot's own centred 5 s moving circular mean (one sway period of the fake
-  SITL's ~0.2 Hz sway, so the sway is not averaged away; a 90° corner then adds about 0.05).
+  Headings: with fewer than 3 team headings at an instant (or no ``team_heading`` in the window), h is
+  the robot's own centred 5 s moving circular mean (a full period of the fake SITL's sway, so the sway
+  is not averaged away; a 90° corner then adds about 0.02 to 0.07).
 
 Non-finite values come out only when a window has no data for a feature: no finite velocity
 (``avg_speed``), no finite position (``formation_error``), or no finite heading (``heading_variance``).
@@ -59,10 +63,11 @@ import numpy as np
 from bridge.window import Window
 
 MIN_TEAM = 3  # robots needed at an instant to tell one robot's fault from the team's
-INLIER_K = 3.0  # inliers: within INLIER_K median deviations of the median ...
+INLIER_K = 3.0  # full weight within INLIER_K x the median distance from the median ...
 MIN_RADIUS_M = 1.0  # ... or within this (positions, m) ...
 MIN_RADIUS_UNIT = 0.1  # ... or this (unit heading vectors: a chord of 0.1 is about 5.7°)
-OWN_MEAN_S = 5.0  # the robot's own moving circular mean for headings, when the team is too small
+COURSE_S = 3.0  # the team's course: its robust mean heading smoothed over this (centred) ...
+OWN_COURSE_S = 5.0  # ... or, with fewer than MIN_TEAM headings, the robot's own heading over this
 
 
 # ---------------------------------------------------------------- pure feature functions (arrays in)
@@ -94,19 +99,19 @@ def circular_variance(angle: np.ndarray) -> float:
     return float(np.clip(1.0 - r, 0.0, 1.0))
 
 
-def heading_variance(heading: np.ndarray, ref: np.ndarray, t: np.ndarray) -> float:
-    """Circular variance of the heading's deviation from the team reference, 0..1.
+def heading_variance(heading: np.ndarray, course: np.ndarray, t: np.ndarray) -> float:
+    """Circular variance of the heading's deviation from the team's course, 0..1.
 
-    heading (T,) rad; ref (T,) the team reference heading at the same times, NaN where the team is too
-    small (there the deviation is from the robot's own centred OWN_MEAN_S moving circular mean);
+    heading (T,) rad; course (T,) the team's course at the same times (TeamReference.heading), NaN
+    where unknown: there the robot's own centred OWN_COURSE_S moving circular mean stands in;
     t (T,) s, increasing.
     """
     h = np.asarray(heading, dtype=float)
-    ref = np.asarray(ref, dtype=float)
-    own = ~np.isfinite(ref)
+    course = np.asarray(course, dtype=float)
+    own = ~np.isfinite(course)
     if own.any():
-        ref = np.where(own, moving_circular_mean(h, np.asarray(t, dtype=float), OWN_MEAN_S), ref)
-    return circular_variance(h - ref)
+        course = np.where(own, moving_circular_mean(h, np.asarray(t, dtype=float), OWN_COURSE_S), course)
+    return circular_variance(h - course)
 
 
 def moving_circular_mean(angle: np.ndarray, t: np.ndarray, width_s: float) -> np.ndarray:
@@ -122,22 +127,29 @@ def moving_circular_mean(angle: np.ndarray, t: np.ndarray, width_s: float) -> np
 
 
 def robust_location(x: np.ndarray, min_radius: float) -> np.ndarray:
-    """x (T, R, D), NaN where a robot has no value -> (T, D) the mean of the inliers at each instant.
+    """x (T, R, D), NaN where a robot has no value -> (T, D) the weighted mean of the inliers at each
+    instant.
 
-    Inliers: the robots within max(min_radius, INLIER_K · d_med) of the coordinate-wise median, d_med
-    the median distance of the robots from it. With fewer than MIN_TEAM robots at an instant, the mean
-    of those present; NaN where none is.
+    Distances are taken from the coordinate-wise median at each instant; the radius is
+    max(min_radius, INLIER_K · the median of those distances over the whole window). A robot within the
+    radius has weight 1, beyond twice the radius 0, linearly in between (so a robot crossing the radius
+    does not make the reference jump); the median where every robot is beyond. With fewer than
+    MIN_TEAM robots at an instant, the plain mean of those present; NaN where none is.
     """
     valid = np.isfinite(x).all(axis=-1)  # (T, R)
     n = valid.sum(axis=1)  # (T,)
     med = _nanmedian_robots(np.where(valid[..., None], x, np.nan), n)  # (T, D)
     dist = np.linalg.norm(x - med[:, None, :], axis=-1)  # (T, R), NaN where not valid
-    d_med = _nanmedian_robots(dist[..., None], n)[:, 0]
-    keep = valid & ((dist <= np.maximum(min_radius, INLIER_K * d_med)[:, None]) | (n < MIN_TEAM)[:, None])
-    count = keep.sum(axis=1)
-    total = np.where(keep[..., None], x, 0.0).sum(axis=1)
+    # one radius for the whole window, from every robot-instant: an instant's own median distance
+    # flickers (three robots of a swaying team can be close together at one instant)
+    pooled = dist[valid & (n >= MIN_TEAM)[:, None]]
+    radius = max(min_radius, INLIER_K * float(np.median(pooled))) if len(pooled) else min_radius
+    weight = np.where(n[:, None] < MIN_TEAM, 1.0, np.clip(2.0 - dist / radius, 0.0, 1.0))
+    weight = np.where(valid, weight, 0.0)
+    total = (weight[..., None] * np.where(valid[..., None], x, 0.0)).sum(axis=1)
+    w = weight.sum(axis=1)[:, None]
     with np.errstate(invalid="ignore", divide="ignore"):
-        return total / count[:, None]
+        return np.where(w > 0, total / w, med)  # every robot far out at one instant: the median
 
 
 def _nanmedian_robots(x: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -165,13 +177,13 @@ class TeamReference:
     pos: np.ndarray  # (T, 3) m, c(t): robust location of the slot-compensated positions
     slots: np.ndarray  # (R, 3) m, each robot's slot: the known one, or the estimated fallback
     estimated: np.ndarray  # (R,) bool, the slot is the fallback estimate
-    heading: np.ndarray  # (T,) rad, team reference heading; NaN where fewer than MIN_TEAM headings
+    heading: np.ndarray  # (T,) rad, the team's course (smoothed robust heading); NaN where unknown
 
 
 def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
-                   team_heading: np.ndarray | None = None) -> TeamReference:
+                   team_heading: np.ndarray | None = None, t: np.ndarray | None = None) -> TeamReference:
     """team_pos (T, R, 3) m, NaN where a robot has no sample; slots (R, 3) or None, NaN rows unknown;
-    team_heading (T, R) rad or None -> the TeamReference (see the module docstring)."""
+    team_heading (T, R) rad or None, at times t (T,) s -> the TeamReference (see the module docstring)."""
     team_pos = np.asarray(team_pos, dtype=float)
     present = np.isfinite(team_pos).all(axis=-1)  # (T, R)
     slotted = np.zeros(team_pos.shape[1], bool) if slots is None else np.isfinite(slots).all(axis=1)
@@ -185,7 +197,7 @@ def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
     compensated = np.where(build[None, :, None], team_pos - np.where(build[:, None], base, 0.0), np.nan)
     c = robust_location(compensated, MIN_RADIUS_M)
     used = np.where(slotted[:, None], base, _mean_offset(team_pos, c))
-    return TeamReference(pos=c, slots=used, estimated=~slotted, heading=_team_heading(team_heading, len(c)))
+    return TeamReference(pos=c, slots=used, estimated=~slotted, heading=_team_course(team_heading, t, len(c)))
 
 
 def _mean_offset(team_pos: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -196,16 +208,21 @@ def _mean_offset(team_pos: np.ndarray, ref: np.ndarray) -> np.ndarray:
         return np.where(ok, off, 0.0).sum(axis=0) / ok.sum(axis=0)
 
 
-def _team_heading(team_heading: np.ndarray | None, t: int) -> np.ndarray:
-    """(T, R) rad or None -> (T,) the robust team heading; NaN where fewer than MIN_TEAM are known."""
-    if team_heading is None:
-        return np.full(t, np.nan)
+def _team_course(team_heading: np.ndarray | None, t: np.ndarray | None, n: int) -> np.ndarray:
+    """(T, R) rad at times t (T,), or None -> (T,) the team's course: the robust mean direction of the
+    robots' headings at each instant, smoothed by a centred COURSE_S moving circular mean (the
+    teammates' sways average out, a turn of the whole team stays); NaN where fewer than MIN_TEAM
+    headings are known."""
+    if team_heading is None or t is None:
+        return np.full(n, np.nan)
     h = np.asarray(team_heading, dtype=float)
+    few = np.isfinite(h).sum(axis=1) < MIN_TEAM
     unit = np.stack([np.cos(h), np.sin(h)], axis=-1)  # (T, R, 2), NaN where unknown
     mean = robust_location(unit, MIN_RADIUS_UNIT)
-    out = np.arctan2(mean[:, 1], mean[:, 0])
-    out[np.isfinite(h).sum(axis=1) < MIN_TEAM] = np.nan
-    return out
+    course = np.where(few, np.nan, np.arctan2(mean[:, 1], mean[:, 0]))
+    course = moving_circular_mean(course, np.asarray(t, dtype=float), COURSE_S)
+    course[few] = np.nan
+    return course
 
 
 # ---------------------------------------------------------------- registry
@@ -313,7 +330,7 @@ def hop_features(windows: Sequence[Window], names: Sequence[str] = DEFAULT_FEATU
         key = (id(w.team_pos_ned), id(w.team_heading), id(w.slots_ned))
         ref = refs.get(key)
         if ref is None:
-            ref = refs[key] = team_reference(w.team_pos_ned, w.slots_ned, w.team_heading)
+            ref = refs[key] = team_reference(w.team_pos_ned, w.slots_ned, w.team_heading, w.t)
         out[i] = [f.of_window(w, ref) for f in fs]
     return out
 
