@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from trust_monitor.active import propose_queries
-from trust_monitor.features import DEFAULT_FEATURES, feature_box
+from trust_monitor.features import DEFAULT_FEATURES, TEAM_SET, feature_box
 from trust_monitor.ks2d import ks2d_uniform
 from trust_monitor.levels import HALF_STEP, boundary_distance
 from trust_monitor.model import STLModel
@@ -38,7 +38,7 @@ class Arm:
     strategy_options: dict = field(default_factory=dict)
 
     def model(self, seed: int) -> STLModel:
-        return STLModel(self.method, seed=seed, **self.options)
+        return STLModel(self.method, seed=seed, feature_set=TEAM_SET, **self.options)  # team-level ψ
 
 
 PAPER = Arm("paper", "paper")

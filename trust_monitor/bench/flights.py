@@ -1,4 +1,5 @@
-"""Raw team-trajectory features as the paper's flights produced them: non-uniform over the box.
+"""Raw team-trajectory features as the paper's flights produced them (non-uniform over the box), and
+per-robot windows as the live monitor sees them (the uncertainty benchmark).
 
 The paper drew its behaviour parameters ψ_c uniformly in a preset range, yet the features measured on
 the flown trajectories were not uniform (2-D KS p < 0.05 on every axis pair): a real team does not
@@ -34,3 +35,33 @@ def sample_raw_features(n: int, rng: np.random.Generator) -> np.ndarray:
     heading = 1.0 - np.exp(-(2.5 * jitter**2 + 0.08 * turns))
     low, high = feature_box(DEFAULT_FEATURES)
     return np.clip(np.stack([speed, formation, heading], axis=1), low, high)
+
+
+FAULT_SHARE = 0.2  # of the per-robot windows below
+
+
+def sample_robot_windows(n: int, rng: np.random.Generator, faulty: float = FAULT_SHARE) -> np.ndarray:
+    """(n, 3) per-robot 10 s windows as the live monitor sees them: mostly healthy, a faulty tail.
+
+    Healthy robots fly near the team's cruise c ~ U(2, 10) m/s (avg_speed = c (0.85 + 0.15 Beta(5, 2))),
+    hold their slot relative to the team reference to about a metre (formation_error = |N(0, 1)| +
+    Exp(0.25)) and keep a steady heading (heading_variance = 1 − exp(−Exp(0.05))). A share ``faulty``
+    of the windows is one of four faults, equally likely: stall (speed U(0, 1), formation U(3, 15)),
+    drift (formation U(4, 15)), erratic heading (heading_variance U(0.3, 1)), speed surge (speed
+    U(10, 12), formation U(1, 6)). Clipped to the default feasible box.
+    """
+    cruise = rng.uniform(2.0, 10.0, n)
+    psi = np.stack([cruise * (0.85 + 0.15 * rng.beta(5.0, 2.0, n)),
+                    np.abs(rng.normal(0.0, 1.0, n)) + rng.exponential(0.25, n),
+                    1.0 - np.exp(-rng.exponential(0.05, n))], axis=1)
+    fault = np.where(rng.random(n) < faulty, rng.integers(0, 4, n), -1)
+    for kind, changes in enumerate((
+            {0: (0.0, 1.0), 1: (3.0, 15.0)},  # stall: the others fly away from it
+            {1: (4.0, 15.0)},  # drift
+            {2: (0.3, 1.0)},  # erratic heading
+            {0: (10.0, 12.0), 1: (1.0, 6.0)})):  # speed surge
+        rows = np.flatnonzero(fault == kind)
+        for column, (low, high) in changes.items():
+            psi[rows, column] = rng.uniform(low, high, len(rows))
+    low, high = feature_box(DEFAULT_FEATURES)
+    return np.clip(psi, low, high)

@@ -7,7 +7,7 @@ import numpy as np
 
 from trust_monitor.active import propose_queries
 from trust_monitor.bench.flights import sample_raw_features
-from trust_monitor.features import feature_box
+from trust_monitor.features import TEAM_SET, feature_box
 from trust_monitor.model import STLModel
 from trust_monitor.operators import population
 
@@ -25,13 +25,13 @@ def measure(repeats: int, seed: int = 0) -> list[tuple[str, float, str]]:
     for method in ("paper", "improved"):
         for n_levels, n_pairs in ((60, 40), (100, 100)):
             def train():
-                STLModel(method, seed=seed).fit_levels(psi[:n_levels], levels[:n_levels]).fit_preferences(
+                STLModel(method, seed=seed, feature_set=TEAM_SET).fit_levels(psi[:n_levels], levels[:n_levels]).fit_preferences(
                     p[:n_pairs], q[:n_pairs], prefer[:n_pairs])
             budget = "budget < 2 s (100 labels)" if n_levels + n_pairs == 100 else "stricter than the budget"
             rows.append((f"two-step training, {method}: {n_levels} ratings + {n_pairs} pairs",
                          _median_time(train, repeats), budget))
     for method, strategy in (("paper", "paper"), ("improved", "kcenter")):
-        m = STLModel(method, seed=seed).fit_levels(psi[:40], levels[:40])
+        m = STLModel(method, seed=seed, feature_set=TEAM_SET).fit_levels(psi[:40], levels[:40])
         rows.append((f"20 queries, {strategy} strategy ({method} model)",
                      _median_time(lambda: propose_queries(m, psi[:40], low, high, 20, strategy=strategy), repeats),
                      "budget < 1 s"))

@@ -1,0 +1,65 @@
+"""What every benchmark of `trust-monitor bench` shares: runs on a pool of worker processes with a
+progress bar, the results folder, and argument types."""
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import signal
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+
+def positive(text: str) -> int:
+    """argparse type: an int of at least 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def results_folder(out: Path | None, prefix: str) -> Path | None:
+    """``out``, or logs/<prefix>_<timestamp>, created; None (after a one-line error) if it cannot be."""
+    out = out or Path("logs") / time.strftime(f"{prefix}_%Y%m%d-%H%M%S")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"bench: cannot create the results folder {out}: {err.strerror}", file=sys.stderr)
+        return None
+    return out
+
+
+def run_all(specs: list, jobs: int, fn) -> list:
+    """fn over specs with a progress bar on stderr, in run order; in-process when jobs == 1.
+
+    Workers are spawned with one torch thread each (tiny networks are fastest that way)."""
+    bar = tqdm(total=len(specs), desc="bench", unit="run", file=sys.stderr, mininterval=1.0)
+    try:
+        if jobs == 1:
+            outs = []
+            for spec in specs:
+                outs.append(fn(spec))
+                bar.update()
+            return outs
+        with multiprocessing.get_context("spawn").Pool(min(jobs, len(specs)), initializer=_worker_init) as pool:
+            indexed = {}
+            for i, out in pool.imap_unordered(_indexed, [(i, fn, s) for i, s in enumerate(specs)]):
+                indexed[i] = out
+                bar.update()
+            return [indexed[i] for i in range(len(specs))]
+    finally:
+        bar.close()
+
+
+def _indexed(job):
+    i, fn, spec = job
+    return i, fn(spec)
+
+
+def _worker_init() -> None:
+    import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it ends the pool
+    torch.set_num_threads(1)
