@@ -1,16 +1,21 @@
-"""STL model: levels, shapes and ranges, the two losses by hand, the λ anchor, persistence, bad input."""
+"""STL model: levels, shapes and ranges, the two losses by hand, the λ anchor, persistence, bad input,
+feature sets, the band, atomic saves and the thread count."""
 from __future__ import annotations
+
+import errno
+import os
 
 import numpy as np
 import pytest
 import torch
 
 from trust_monitor import STLModel
-from trust_monitor.bench.flights import sample_raw_features
-from trust_monitor.features import feature_box
+from trust_monitor.bench.flights import sample_raw_features, sample_robot_windows
+from trust_monitor.features import (REGISTRY, ROBOT_SET, TEAM_SET, FeatureSet, FeatureSpec, feature_box, mean,
+                                    register_feature)
 from trust_monitor.levels import LEVELS, boundary_distance, key_to_level, level_index, nearest_level
-from trust_monitor.model import EnsembleMLP, _level_loss, _preference_loss
-from trust_monitor.operators import easy_operator
+from trust_monitor.model import EnsembleMLP, _level_loss, _preference_loss, custom_feature_set
+from trust_monitor.operators import easy_operator, population
 
 FAST = dict(epochs_levels=150, epochs_preferences=100)
 
@@ -148,3 +153,183 @@ def test_bad_input_is_refused(data):
     assert m.predict(psi[:3], feature_names=m.features).shape == (3,)
     low, high = feature_box(m.features)
     assert np.all(np.abs(m.predict(np.stack([low, high]))) <= 1)
+
+
+# ---------------------------------------------------------------- feature sets
+
+def test_the_model_stores_its_feature_set_and_refuses_another(tmp_path, data):
+    _, psi, levels, _ = data
+    assert STLModel().feature_set == ROBOT_SET
+    team = STLModel(feature_set=TEAM_SET, **FAST).fit_levels(psi, levels)
+    team.check_feature_set(TEAM_SET)
+    with pytest.raises(ValueError, match="^model trained on features team/1; these windows are robot-relative/1$"):
+        team.check_feature_set(ROBOT_SET)
+    newer = FeatureSet("team", 2, TEAM_SET.features)
+    with pytest.raises(ValueError, match="these windows are team/2"):
+        team.check_feature_set(newer)
+    team.save(tmp_path / "team.pt")
+    back = STLModel.load(tmp_path / "team.pt")
+    assert back.feature_set == TEAM_SET
+    with pytest.raises(ValueError, match="robot-relative/1"):
+        back.check_feature_set(ROBOT_SET)
+    assert back.version == team.version != STLModel(**FAST).fit_levels(psi, levels).version
+    # custom names make a set of their own; a set and names that disagree are refused
+    reordered = ("heading_variance", "avg_speed", "formation_error")
+    custom = STLModel(features=reordered)
+    assert custom.feature_set == custom_feature_set(reordered) and custom.features == reordered
+    assert custom.feature_set.id == "custom:heading_variance,avg_speed,formation_error/1"
+    with pytest.raises(ValueError, match="differ from feature set robot-relative/1"):
+        STLModel(feature_set=ROBOT_SET, features=reordered)
+
+
+def test_an_old_model_file_is_refused_in_one_line(tmp_path):
+    path = tmp_path / "old.pt"
+    torch.save({"format": "stl-model/1", "features": list(ROBOT_SET.features)}, path)
+    with pytest.raises(ValueError) as err:
+        STLModel.load(path)
+    assert "stl-model/1" in str(err.value) and "retrain" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_loading_a_model_whose_feature_is_not_registered_names_the_feature(tmp_path, data):
+    _, psi, levels, _ = data
+    register_feature(FeatureSpec("climb_rate", "m/s", lambda w: 0.0, mean, -5.0, 5.0))
+    try:
+        names = ("avg_speed", "formation_error", "climb_rate")
+        m = STLModel(features=names, **FAST).fit_levels(np.c_[psi[:, :2], np.zeros(len(psi))], levels)
+        m.save(tmp_path / "custom.pt")
+        assert STLModel.load(tmp_path / "custom.pt").features == names
+    finally:
+        del REGISTRY["climb_rate"]
+    with pytest.raises(ValueError) as err:
+        STLModel.load(tmp_path / "custom.pt")
+    assert "climb_rate" in str(err.value) and "not registered" in str(err.value) and "\n" not in str(err.value)
+
+
+# ---------------------------------------------------------------- the band
+
+@pytest.fixture(scope="module")
+def live():
+    """A default model on 80 per-robot windows (mostly healthy, a faulty tail) plus 30 pairs."""
+    rng = np.random.default_rng(1)
+    op = population()[0]
+    psi = sample_robot_windows(80, rng)
+    p, q = sample_robot_windows(30, rng), sample_robot_windows(30, rng)
+    m = STLModel(seed=7).fit_levels(psi, op.rate(psi, rng)).fit_preferences(p, q, op.prefer(p, q, rng))
+    return op, psi, m, rng
+
+
+def test_band_ordering_and_bounds(live):
+    _, psi, m, rng = live
+    low, high = feature_box()
+    x = np.vstack([sample_robot_windows(300, rng), rng.uniform(low, high, (300, 3)), np.stack([low, high])])
+    trust, lower, upper = m.predict_band(x)
+    assert trust.shape == lower.shape == upper.shape == (len(x),)
+    assert np.array_equal(trust, m.predict(x))
+    assert np.all(lower <= trust) and np.all(trust <= upper)
+    assert np.all(lower >= -1) and np.all(upper <= 1)
+    assert np.all(upper - lower > 0)  # never a point: the operator's own rating varies
+    assert np.median(upper[:300] - lower[:300]) < 0.8  # on windows like the rated ones it says something
+
+
+def test_band_covers_fresh_ratings_at_its_calibrated_level(live):
+    op, _, m, rng = live
+    x = sample_robot_windows(2000, rng)
+    _, lower, upper = m.predict_band(x)
+    rated = op.rate(x, rng)  # what the band is calibrated on: fresh noisy ratings
+    assert 0.7 < np.mean((lower <= rated) & (rated <= upper))
+    u = op.utility(x)  # the noiseless trust is covered more often than the ratings
+    assert np.mean((lower <= u) & (u <= upper)) > 0.8
+
+
+def test_band_widens_away_from_the_labelled_data(live):
+    _, psi, m, rng = live
+    low, high = feature_box()
+    x = rng.uniform(low, high, (3000, 3))
+    d = m.rated_distance(x)
+    _, lower, upper = m.predict_band(x)
+    width = upper - lower
+    near, far = width[d < np.quantile(d, 0.2)], width[d > np.quantile(d, 0.8)]
+    assert far.mean() > 1.5 * near.mean()
+    assert np.allclose(m.rated_distance(psi[:10]), 0, atol=1e-6)  # a rated ψ is at distance 0
+
+
+def test_where_the_members_agree_distance_alone_widens_the_band():
+    """An operator who rated every healthy robot -1: all members learn -1 everywhere and agree, so
+    only the distance to the rated windows can say that a far window was never seen."""
+    rng = np.random.default_rng(2)
+    psi = sample_robot_windows(60, rng, faulty=0.0)
+    m = STLModel(seed=3, **FAST).fit_levels(psi, np.full(len(psi), -1.0))
+    low, high = feature_box()
+    far = np.array([[11.0, 14.0, 0.9], [0.5, 14.0, 0.95], [11.5, 1.0, 0.9]])
+    d = m.rated_distance(far)
+    assert np.all(d > 1.0)
+    trust, lower, upper = m.predict_band(np.vstack([psi[:5], far]))
+    assert np.all(upper[:5] - lower[:5] < 0.15)  # on the rated windows: narrow
+    assert np.all(upper[5:] - lower[5:] >= m.config.band_distance * d - 1e-9)
+    assert np.all(upper[5:] - lower[5:] > 0.25)
+
+
+def test_band_survives_save_and_load(tmp_path, live):
+    _, _, m, rng = live
+    m.save(tmp_path / "m.pt")
+    back = STLModel.load(tmp_path / "m.pt")
+    x = sample_robot_windows(200, rng)
+    for a, b in zip(back.predict_band(x), m.predict_band(x)):
+        assert np.array_equal(a, b)
+    assert back.version == m.version
+
+
+def test_band_members_leave_the_prediction_as_it_was(data):
+    _, psi, levels, test = data
+    plain = STLModel(seed=4, band_members=0, **FAST).fit_levels(psi, levels)
+    banded = STLModel(seed=4, **FAST).fit_levels(psi, levels)
+    for m in (plain, banded):
+        m.fit_preferences(psi[:30], psi[30:60], np.arange(30) % 3 == 0)
+    assert np.array_equal(plain.predict(test), banded.predict(test))
+    with pytest.raises(RuntimeError, match="no band members"):
+        plain.predict_band(test)
+
+
+def test_too_few_ratings_give_the_whole_range(data):
+    _, psi, levels, test = data
+    m = STLModel(seed=0, **FAST).fit_levels(psi[:3], levels[:3])
+    _, lower, upper = m.predict_band(test[:20])
+    assert np.all(lower == -1) and np.all(upper == 1)
+
+
+# ---------------------------------------------------------------- reliability
+
+def test_a_failed_save_leaves_the_old_file_intact(tmp_path, monkeypatch, data):
+    _, psi, levels, test = data
+    path = tmp_path / "m.pt"
+    old = STLModel(seed=0, **FAST).fit_levels(psi, levels)
+    old.save(path)
+    before = path.read_bytes()
+    new = STLModel(seed=1, **FAST).fit_levels(psi[:50], levels[:50])
+
+    def disk_full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        new.save(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]  # no temporary file left behind
+    assert np.array_equal(STLModel.load(path).predict(test), old.predict(test))
+    new.save(path)
+    assert np.array_equal(STLModel.load(path).predict(test), new.predict(test))
+
+
+def test_training_and_prediction_leave_the_thread_count_alone(monkeypatch, data):
+    _, psi, levels, test = data
+    calls = []
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: calls.append(n))
+    before = torch.get_num_threads()
+    m = STLModel(seed=0, **FAST).fit_levels(psi, levels)
+    m.fit_preferences(psi[:20], psi[20:40], np.ones(20, bool))
+    for _ in range(3):
+        m.predict(test)
+        m.predict_band(test)
+        m.uncertainty(test)
+    assert calls == [] and torch.get_num_threads() == before
