@@ -14,19 +14,21 @@ counted as garbage. A frame whose msgid no dialect knows cannot be CRC-checked: 
 garbage. A partial frame at the end of a chunk waits for the link's next chunk; on a datagram link
 (UDP carries whole frames) it is counted *truncated* instead.
 
-With a signing key the parser also checks MAVLink2 signatures: a bad or replayed signature drops the
-frame (counted), an unsigned frame is kept and counted as unsigned.
+With a signing key (a `bridge.signing.SignatureCheck`) the parser also checks MAVLink2 signatures:
+a bad or replayed signature drops the frame (counted); an unsigned frame (MAVLink1 included) is kept
+and counted as unsigned, or, with `require_signing`, dropped and counted as `unsigned_rejected`.
+Dropped frames are never returned, so nothing downstream sees them.
 """
 from __future__ import annotations
 
-import hashlib
 import re
-import struct
 from collections import namedtuple
 from dataclasses import dataclass, fields
 
 from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+from bridge.signing import REPLAYED, SIGNED, SignatureCheck
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
@@ -42,7 +44,6 @@ WANTED = frozenset({
 })
 
 _START = re.compile(b"[\xfd\xfe]")
-_SIG_TIMESTAMP = struct.Struct("<Q")
 
 
 # ---------------------------------------------------------------- message layouts, from the dialect
@@ -135,8 +136,10 @@ class ParseCounts:
     truncated: int = 0  # frames cut short (end of a datagram, or of the input)
     unknown_msgid: int = 0
     bad_flags: int = 0  # MAVLink2 incompatibility flags we do not understand
-    signature_errors: int = 0  # wrong or replayed signatures (only checked with a key)
-    unsigned: int = 0  # frames without a signature (only counted with a key)
+    signature_errors: int = 0  # wrong signatures (only checked with a key), dropped
+    replayed: int = 0  # right signature, timestamp not newer than its stream's (or a stale new stream), dropped
+    unsigned: int = 0  # frames without a signature, kept (only counted with a key)
+    unsigned_rejected: int = 0  # frames without a signature, dropped (require_signing)
 
     def add(self, other: ParseCounts) -> None:
         for f in fields(self):
@@ -144,7 +147,8 @@ class ParseCounts:
 
     @property
     def bad_frames(self) -> int:
-        return self.crc_errors + self.truncated + self.bad_flags + self.signature_errors
+        return (self.crc_errors + self.truncated + self.bad_flags + self.signature_errors + self.replayed
+                + self.unsigned_rejected)
 
 
 # ---------------------------------------------------------------- the parser
@@ -153,14 +157,22 @@ class FrameParser:
     """Parses the byte stream of one link. `parse(data)` returns the frames completed by `data`."""
 
     def __init__(self, datagram: bool = False, signing_key: bytes | None = None,
-                 wanted: dict[int, MessageSpec] = SPECS):
+                 wanted: dict[int, MessageSpec] = SPECS, *, require_signing: bool = False,
+                 signatures: SignatureCheck | None = None, link: str = ""):
+        """`signatures` (shared by the parsers of one ingest) or `signing_key` (a check of its own)
+        turn signature checks on; `link` names this parser's link in the replay streams."""
+        if signatures is None and signing_key is not None:
+            signatures = SignatureCheck(signing_key)
+        if require_signing and signatures is None:
+            raise ValueError("require_signing needs a signing key")
         self.datagram = datagram
         self.counts = ParseCounts()
         self.bad_sysids: dict[int, int] = {}  # header sysid of CRC-failed frames (best effort), count
         self._wanted = wanted
         self._tail = b""
-        self._key = signing_key
-        self._sig_stamps: dict[tuple[int, int, int], int] = {}
+        self._signatures = signatures
+        self._require = require_signing
+        self._link = link
 
     def parse(self, data: bytes) -> list[Frame]:
         c = self.counts
@@ -223,7 +235,7 @@ class FrameParser:
                 i += 1
                 continue
             signed = bool(flags & IFLAG_SIGNED)
-            if self._key is not None and not self._signature_ok(buf, i, end, signed, sysid, compid):
+            if self._signatures is not None and not self._signature_ok(buf, i, end, signed, sysid, compid):
                 i = end
                 continue
             c.frames += 1
@@ -262,18 +274,19 @@ class FrameParser:
 
     def _signature_ok(self, buf: bytes, i: int, end: int, signed: bool, sysid: int, compid: int) -> bool:
         if not signed:
+            if self._require:
+                self.counts.unsigned_rejected += 1
+                return False
             self.counts.unsigned += 1
             return True
-        sig_start = end - SIGNATURE_LEN
-        link_id = buf[sig_start]
-        stamp = _SIG_TIMESTAMP.unpack(buf[sig_start + 1 : sig_start + 7] + b"\0\0")[0]
-        digest = hashlib.sha256(self._key + buf[i : end - 6]).digest()[:6]
-        stream = (link_id, sysid, compid)
-        if digest != buf[end - 6 : end] or stamp <= self._sig_stamps.get(stream, -1):
+        verdict = self._signatures.check(self._link, buf[i:end], sysid, compid)
+        if verdict == SIGNED:
+            return True
+        if verdict == REPLAYED:
+            self.counts.replayed += 1
+        else:
             self.counts.signature_errors += 1
-            return False
-        self._sig_stamps[stream] = stamp
-        return True
+        return False
 
 
 def _checks_at(buf: bytes, i: int) -> bool:

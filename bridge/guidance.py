@@ -22,7 +22,6 @@ as MAVProxy takes it), and reported to `on_tx` as a RawChunk so the recorder log
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import threading
 import time
@@ -35,11 +34,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from bridge.decode import MSG_IDS, Frame
 from bridge.frames import RawChunk
 from bridge.links import LinkSet
+from bridge.signing import parse_signing_key, signing_now
+
+__all__ = ["ACTIONS", "CommandResult", "Guidance", "Sender", "encode_action", "parse_signing_key"]
 
 log = logging.getLogger(__name__)
 
 _COMMAND_ACK = MSG_IDS["COMMAND_ACK"]
-_SIGNING_EPOCH_UNIX = 1420070400  # signing timestamps: 10 µs units since 2015-01-01
 NAN = float("nan")
 
 ACTIONS = ("hold", "rtl", "land", "resume")
@@ -53,19 +54,6 @@ _PX4 = {  # action -> (command, p1, p2, p3)
 }
 SLOT_PARAMS = ("FORM_SLOT_N", "FORM_SLOT_E", "FORM_SLOT_D")  # a robot's formation slot (sitl_fake)
 _ARDUPILOT_MODES = {"hold": ("LOITER", "HOLD"), "rtl": ("RTL",), "resume": ("AUTO",)}
-
-
-def parse_signing_key(text: str) -> bytes:
-    """A 32-byte key from 64 hex digits, else from a passphrase (SHA-256, as MAVProxy does)."""
-    text = text.strip()
-    if not text:
-        raise ValueError("empty signing key")
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    return hashlib.sha256(text.encode()).digest()
 
 
 def encode_action(action: str, autopilot: int | None, mav_type: int | None) -> tuple[int, list[float]]:
@@ -112,8 +100,7 @@ class Sender:
         """Pack a pymavlink message and send it on a link (to `sysid`'s peer on a shared port)."""
         with self._lock:
             if self.mav.signing.sign_outgoing:
-                now = int((time.time() - _SIGNING_EPOCH_UNIX) * 100_000)
-                self.mav.signing.timestamp = max(self.mav.signing.timestamp, now)
+                self.mav.signing.timestamp = max(self.mav.signing.timestamp, signing_now())
             data = msg.pack(self.mav)
             self.mav.seq = (self.mav.seq + 1) % 256  # pymavlink counts only in send()
         ok = self.links.send(link_name, data, sysid)

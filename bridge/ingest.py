@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 from bridge.decode import MSG_IDS, Frame, FrameParser, ParseCounts
 from bridge.frames import RawChunk
 from bridge.link_health import LinkHealth
+from bridge.signing import SignatureCheck, signing_now
 from bridge.state import UPDATES, RobotState, TeamFrame, enum_name, is_vehicle
 from bridge.timebase import ClockConfig, Event, VehicleClock
 from bridge.window import Window
@@ -54,6 +55,8 @@ class IngestConfig:
     origin_lla: tuple[float, float, float] | None = None  # team NED origin: lat, lon deg; alt m MSL
     slots: dict[int, tuple[float, float, float]] | None = None  # sysid -> formation slot (NED, m)
     signing_key: bytes | None = None  # check MAVLink2 signatures of received frames
+    require_signing: bool = False  # drop unsigned frames (MAVLink1 included), not just count them
+    signing_clock: bool = False  # judge new signing streams against the wall clock too (live links)
     align_wait_s: float = 2.0  # vehicle time to wait for SYSTEM_TIME before aligning on receipt
     duplicate_evidence: int = 3  # reboots or sequence disorders ...
     duplicate_window_s: float = 10.0  # ... within this much receive time: two vehicles, one id
@@ -145,6 +148,10 @@ class Ingest:
         self._evidence: dict[int, deque] = {}  # sysid -> recv_ns of recent duplicate-id evidence
         self._live: set[int] = set()  # robots that hold the team's windows: not stale, no conflict
         self._parsers: dict[str, FrameParser] = {}
+        if config.require_signing and config.signing_key is None:
+            raise ValueError("require_signing needs a signing key")
+        self.signatures = None if config.signing_key is None else SignatureCheck(  # shared by the parsers
+            config.signing_key, clock=signing_now if config.signing_clock else None)
         self._streams = self.health.streams
         self._hooks: dict[str, list] = {h: [] for h in _HOOKS}
         self._bound: list = []  # the listeners whose hooks are in _hooks
@@ -408,8 +415,9 @@ class Ingest:
         self._bound = list(self.listeners)
 
     def _add_parser(self, link: str) -> FrameParser:
-        parser = self._parsers[link] = FrameParser(datagram=link.startswith("udp"),
-                                                   signing_key=self.config.signing_key)
+        parser = self._parsers[link] = FrameParser(datagram=link.startswith("udp"), link=link,
+                                                   signatures=self.signatures,
+                                                   require_signing=self.config.require_signing)
         self._stats.links[link] = parser.counts
         return parser
 

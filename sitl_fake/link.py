@@ -83,8 +83,9 @@ class Inbox:
         self.parser.robust_parsing = True
         self.signatures = SignatureCheck(key) if key is not None else None
 
-    def parse(self, data: bytes, counters: Counters) -> list[tuple[object, str]]:
-        """The valid messages in one datagram, each with SIGNED, UNSIGNED or BAD."""
+    def parse(self, data: bytes, counters: Counters, link: str = "") -> list[tuple[object, str]]:
+        """The valid messages in one datagram (received on socket `link`), each with SIGNED, UNSIGNED
+        or BAD."""
         counters.datagrams_in += 1
         parser = self.parser
         messages = parser.parse_buffer(data) or []
@@ -101,6 +102,7 @@ class Inbox:
                 counters.messages_in += 1
                 auth = UNSIGNED
                 if self.signatures is not None:
-                    auth = self.signatures.check(bytes(msg.get_msgbuf()), msg.get_srcSystem(), msg.get_srcComponent())
+                    auth = self.signatures.check(bytes(msg.get_msgbuf()), msg.get_srcSystem(),
+                                                 msg.get_srcComponent(), link)
                 good.append((msg, auth))
         return good

@@ -319,7 +319,7 @@ class FakeSitl:
     def _receive(self, unit: _Unit, ep: Endpoint, data: bytes, addr) -> None:
         if self._lost(unit):
             return
-        messages = unit.inbox.parse(data, self._counters)
+        messages = unit.inbox.parse(data, self._counters, ep.name)
         if messages:
             ep.heard(addr)
         frames = []

@@ -139,7 +139,7 @@ def test_signatures_checked_with_a_key():
     out = p.parse(b"".join(frames) + bad + frames[0] + plain)  # frames[0] again: a replay
     assert [f.raw for f in out] == frames + [plain]
     assert all(f.signed for f in out[:3]) and not out[3].signed
-    assert p.counts.signature_errors == 2 and p.counts.unsigned == 1
+    assert (p.counts.signature_errors, p.counts.replayed, p.counts.unsigned) == (1, 1, 1)
     # without a key the signature is carried, not checked
     assert len(FrameParser().parse(bad)) == 1
 

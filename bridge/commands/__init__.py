@@ -6,12 +6,14 @@ stderr and exit status 1; argparse itself exits 2 on bad usage.
 """
 from __future__ import annotations
 
+import argparse
 import functools
 import logging
 import sys
 from collections.abc import Callable
 
 from bridge.mcap_log import LogFormatError
+from bridge.signing import parse_signing_key
 from bridge.tlog import TlogFormatError
 
 USER_ERRORS = (OSError, LogFormatError, TlogFormatError)
@@ -44,3 +46,33 @@ def _one_line(err: BaseException) -> str:
     if isinstance(err, OSError) and err.filename is not None:
         return f"{err.filename}: {err.strerror or err}"
     return str(err).splitlines()[0] if str(err) else type(err).__name__
+
+
+SIGNING_HELP = """MAVLink2 signing of what is received. No key: signatures are carried, not checked. \
+--signing-key alone: signed frames are checked (wrong or replayed signatures dropped and counted); \
+unsigned frames and MAVLink1 are accepted and counted. With --require-signing: only correctly \
+signed MAVLink2 frames are used; unsigned, MAVLink1, wrongly signed and replayed frames are counted \
+and dropped before they reach robots, windows, link health or guidance."""
+
+
+def add_signing_arguments(parser: argparse.ArgumentParser) -> None:
+    """--signing-key and --require-signing, for every command that reads MAVLink."""
+    group = parser.add_argument_group("signing", SIGNING_HELP)
+    group.add_argument("--signing-key", metavar="KEY",
+                       help="64 hex digits, or a passphrase (SHA-256, as MAVProxy); commands that send sign with it")
+    group.add_argument("--require-signing", action="store_true",
+                       help="use only correctly signed frames (needs --signing-key)")
+
+
+def signing_options(args: argparse.Namespace, live: bool) -> dict:
+    """IngestConfig fields for the signing arguments. `live`: the links are live, so new signing
+    streams are also judged against the wall clock (off for recordings, whose frames are old)."""
+    if args.require_signing and not args.signing_key:
+        raise UsageError("--require-signing needs --signing-key")
+    if not args.signing_key:
+        return {}
+    try:
+        key = parse_signing_key(args.signing_key)
+    except ValueError as err:
+        raise UsageError(f"--signing-key: {err}") from None
+    return {"signing_key": key, "require_signing": args.require_signing, "signing_clock": live}

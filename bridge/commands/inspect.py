@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bridge.commands import UsageError, command
+from bridge.commands import UsageError, add_signing_arguments, command, signing_options
 from bridge.ingest import Ingest, IngestConfig
 from bridge.mcap_log import McapRawReader
 from bridge.replay import open_log, replay
@@ -31,6 +31,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="window hop, s (default %(default)s)")
     parser.add_argument("-v", "--verbose", action="store_true",
                         help="also log each event as the replay meets it (the report counts them anyway)")
+    add_signing_arguments(parser)
 
 
 @dataclass
@@ -79,9 +80,11 @@ def summarise(path: Path, config: IngestConfig) -> dict:
         "bad_frames": stats.bad_frames,
         "frames": stats.frames,
         "corrupt": {"crc_errors": parse.crc_errors, "truncated": parse.truncated, "bad_flags": parse.bad_flags,
-                    "signature_errors": parse.signature_errors, "garbage_bytes": parse.garbage_bytes,
+                    "signature_errors": parse.signature_errors, "replayed": parse.replayed,
+                    "unsigned_rejected": parse.unsigned_rejected, "garbage_bytes": parse.garbage_bytes,
                     "sysid0": stats.sysid0},
         "unknown_msgid": parse.unknown_msgid,
+        "unsigned": parse.unsigned,
         "skipped": parse.skipped,
         "clock": {"resets": stats.clock_resets, "jumps": stats.clock_jumps, "wraps": stats.clock_wraps,
                   "realigns": stats.realigns, "conflicts": stats.conflicts},
@@ -115,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--window and --hop must be positive and finite")
     if not args.verbose:
         logging.getLogger("bridge.ingest").setLevel(logging.ERROR)
-    report = summarise(args.log, IngestConfig(window_s=args.window, hop_s=args.hop))
+    signing = signing_options(args, live=False)
+    report = summarise(args.log, IngestConfig(window_s=args.window, hop_s=args.hop, **signing))
     print(json.dumps(report) if args.json else render(report))
     return 0

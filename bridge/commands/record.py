@@ -5,7 +5,9 @@ one channel per link), and the robots' state and position (/uav{N}/state, /uav{N
 times a second each) as the bridge's ingest sees them, so Foxglove shows the team on a map.
 
 Without --connect it starts the bundled fake SITL (`python -m sitl_fake.cli`) on free loopback ports
-and records its API streams. Ctrl-C (or SIGTERM, or the end of --duration) stops the recording and
+and records its API streams (signed with --signing-key, if given). With a signing key the last
+signing timestamp of each stream is kept in `signing-state.json` in the output's folder (loaded at
+start, saved every 5 s and at the end), so frames captured before a restart are replays after it. Ctrl-C (or SIGTERM, or the end of --duration) stops the recording and
 finishes the file; a recorder killed harder loses at most the last half second
 (`trust-monitor recover` rebuilds the file; replay and inspect read it as it is). At the end it
 prints what `trust-monitor inspect` says of the finished file.
@@ -25,10 +27,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-from bridge.commands import UsageError, command, inspect
+from bridge.commands import UsageError, add_signing_arguments, command, inspect, signing_options
 from bridge.ingest import Ingest, IngestConfig
 from bridge.links import Link, LinkError, LinkSet, open_link
 from bridge.mcap_log import Recorder, default_log_path
+from bridge.signing import STATE_FILE, keep_timestamps
 
 _STATUS_EVERY_S = 5.0
 _PORT_TRIES = 20
@@ -43,6 +46,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "device, a .tlog/.mcap file); repeat for several links. Default: the fake SITL")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="MCAP file to write (default: logs/run-<time>.mcap)")
+    add_signing_arguments(parser)
     sitl = parser.add_argument_group("bundled fake SITL (only without --connect)")
     sitl.add_argument("--vehicles", type=int, default=6, help="vehicles to simulate (default %(default)s)")
     sitl.add_argument("--speedup", type=float, default=1.0, help="simulation speed, x real time (default %(default)s)")
@@ -162,12 +166,15 @@ class SitlChild:
         return bool(died)
 
 
-def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int) -> SitlChild:
+def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int,
+                    signing_key: str | None = None) -> SitlChild:
     """Start the fake SITL, sending vehicle i's API stream to api_port + i; it dies with us
     (Linux: PR_SET_PDEATHSIG), so a recorder killed hard leaves no simulator behind."""
     cmd = [sys.executable, "-m", "sitl_fake.cli", "--vehicles", str(vehicles), "--speedup", str(speedup),
            "--seed", str(seed), "--host", "127.0.0.1", "--api-port", str(api_port), "--no-gcs-stream",
            "--bind-api", "0", "--bind-gcs", "0", "--no-truth", "--log-level", "WARNING"]
+    if signing_key:
+        cmd += ["--signing-key", signing_key]
     log = tempfile.TemporaryFile()
     return SitlChild(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=log, preexec_fn=_die_with_parent), log)
 
@@ -195,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_log_path()
     if args.out is not None and args.out.exists():
         raise UsageError(f"{args.out} exists; choose another --out")
+    signing = signing_options(args, live=True)
     # SIGINT and SIGTERM set a flag that the loop checks, rather than raising in the middle of a
     # write; SIGINT explicitly, since a shell's background job starts with it ignored
     stop = StopFlag()
@@ -214,14 +222,15 @@ def run(args: argparse.Namespace) -> int:
             base, opened = open_port_block(min(args.vehicles, _SITL_PORT_SLOTS))
             for link in opened:
                 links.add(link)
-            child = start_fake_sitl(args.vehicles, args.speedup, args.seed, base)
+            child = start_fake_sitl(args.vehicles, args.speedup, args.seed, base, args.signing_key)
             child.watch(stop)
-        ingest = Ingest(IngestConfig())
+        ingest = Ingest(IngestConfig(**signing))
         meta = {"links": " ".join(links.links), "command": " ".join(sys.argv),
                 "source": "fake SITL" if child else "connect"}
         out.parent.mkdir(parents=True, exist_ok=True)
         print(f"recording {', '.join(links.links)} to {out} (Ctrl-C to stop)", file=sys.stderr)
-        with Recorder(out, metadata=meta) as recorder:
+        with keep_timestamps(ingest.signatures, out.parent / STATE_FILE), \
+                Recorder(out, metadata=meta) as recorder:
             ingest.listeners.append(recorder)
             summary = record_links(links, ingest, recorder, duration_s=args.duration, stop=stop, status=_status)
             why = stop.reasons[0] if stop.is_set() else summary.stopped_by
@@ -246,5 +255,5 @@ def run(args: argparse.Namespace) -> int:
     if sitl_failed or recorder.error is not None:
         return 1
     # what a replay of the finished file holds: proof that it reads back, and the per-robot summary
-    print(inspect.render(inspect.summarise(out, IngestConfig())))
+    print(inspect.render(inspect.summarise(out, IngestConfig(**{**signing, "signing_clock": False}))))
     return 0
