@@ -17,3 +17,4 @@ class RawChunk:
     recv_ns: int  # receive wall-clock, ns since the Unix epoch (MCAP log_time)
     data: bytes
     tx: bool = False  # True for bytes the bridge sent
+    peer: tuple[str, int] | None = None  # the sender's address on a UDP link (not recorded)

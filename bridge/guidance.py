@@ -14,7 +14,14 @@ when unknown.
 
 A command is sent, then resent (confirmation 1, 2, ...) each `timeout_s` (0.5 s) without an ACK, up
 to `retries` (3) times, as MAVSDK does. The outcome is *accepted*, *rejected* (any other MAV_RESULT;
-IN_PROGRESS only extends the wait), *timed out*, or *unsent* (no way to reach the robot).
+IN_PROGRESS only extends the wait), *timed out*, *unsent* (no way to reach the robot; `reason` says
+why), *superseded* (a newer command of the same id replaced it before its outcome), or *unconfirmed*.
+
+hold, rtl and resume are all DO_SET_MODE, and an ACK does not say which one it answers: the late ACK
+of a superseded hold would confirm the rtl. So a mode command is *accepted* only when its ACK is
+accepted AND a HEARTBEAT of the robot shows the commanded custom_mode (before the ACK or within
+`confirm_s`, 2.5 s, after it); an accepted ACK without that heartbeat is *unconfirmed* (the reason
+names the mode the robot reports). land (NAV_LAND) is confirmed by its ACK alone.
 
 Everything the bridge sends goes through `Sender`: MAVLink2 from its own system id (default 250/190,
 not QGC's 255 nor MAVSDK's 245), signed when a key is set (SHA-256 of a passphrase, or 64 hex digits,
@@ -41,6 +48,7 @@ __all__ = ["ACTIONS", "CommandResult", "Guidance", "Sender", "encode_action", "p
 log = logging.getLogger(__name__)
 
 _COMMAND_ACK = MSG_IDS["COMMAND_ACK"]
+_HEARTBEAT = MSG_IDS["HEARTBEAT"]
 NAN = float("nan")
 
 ACTIONS = ("hold", "rtl", "land", "resume")
@@ -73,6 +81,15 @@ def encode_action(action: str, autopilot: int | None, mav_type: int | None) -> t
     return command, [float(p) for p in given] + [NAN] * (7 - len(given))
 
 
+def commanded_mode(command: int, params: list[float], autopilot: int | None) -> int | None:
+    """The HEARTBEAT custom_mode a command asks for (DO_SET_MODE), else None."""
+    if command != mav.MAV_CMD_DO_SET_MODE:
+        return None
+    if autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return int(params[1])
+    return int(params[1]) << 16 | int(params[2]) << 24  # PX4: main mode << 16 | sub mode << 24
+
+
 # ---------------------------------------------------------------- sending
 
 class Sender:
@@ -96,14 +113,25 @@ class Sender:
     def sysid(self) -> int:
         return self.mav.srcSystem
 
+    def heard(self, chunk: RawChunk, frame: Frame) -> None:
+        """A frame the ingest passed on (CRC checked, signed where required): its sender's address is
+        where this sysid's commands go on that link."""
+        self.links.learn(chunk.link, frame.sysid, chunk.peer)
+
+    def unreachable(self, link_name: str, sysid: int | None) -> str | None:
+        """Why a message for `sysid` on `link_name` cannot be sent now, or None."""
+        return self.links.unreachable(link_name, sysid)
+
     def send(self, link_name: str, msg, sysid: int | None = None) -> bool:
-        """Pack a pymavlink message and send it on a link (to `sysid`'s peer on a shared port)."""
+        """Pack a pymavlink message and send it on a link (to `sysid`'s peer on a shared port). Sends
+        are serialised (packing and writing under one lock), so threads never interleave bytes or
+        sequence numbers on a stream."""
         with self._lock:
             if self.mav.signing.sign_outgoing:
                 self.mav.signing.timestamp = max(self.mav.signing.timestamp, signing_now())
             data = msg.pack(self.mav)
             self.mav.seq = (self.mav.seq + 1) % 256  # pymavlink counts only in send()
-        ok = self.links.send(link_name, data, sysid)
+            ok = self.links.send(link_name, data, sysid)
         if ok:
             self.sent += 1
             if self.on_tx is not None:
@@ -120,10 +148,11 @@ class CommandResult:
     sysid: int
     action: str
     command: int
-    outcome: str  # "accepted" | "rejected" | "timed_out" | "unsent"
+    outcome: str  # "accepted" | "rejected" | "timed_out" | "unsent" | "superseded" | "unconfirmed"
     result: str | None = None  # MAV_RESULT name from the ACK
     attempts: int = 0
     elapsed_s: float = 0.0
+    reason: str | None = None  # why unsent or unconfirmed
 
     @property
     def accepted(self) -> bool:
@@ -131,8 +160,9 @@ class CommandResult:
 
     def __str__(self) -> str:
         why = f" ({self.result})" if self.result else ""
+        because = f": {self.reason}" if self.reason else ""
         return (f"uav{self.sysid} {self.action}: {self.outcome.replace('_', ' ')}{why} after "
-                f"{self.attempts} attempt(s), {self.elapsed_s:.2f} s")
+                f"{self.attempts} attempt(s), {self.elapsed_s:.2f} s{because}")
 
 
 @dataclass
@@ -144,7 +174,10 @@ class _Pending:
     link: str
     started: float
     deadline: float
+    mode: int | None = None  # custom_mode the heartbeat must show (mode commands)
     attempts: int = 1
+    acked: str | None = None  # MAV_RESULT name of an accepted ACK still waiting for the mode
+    mode_seen: bool = False
     result: CommandResult | None = None
     done: threading.Event = field(default_factory=threading.Event)
 
@@ -159,8 +192,9 @@ class Guidance:
     take the bridge for a GCS and fail safe when the bridge stops."""
 
     def __init__(self, sender: Sender, robots: dict, timeout_s: float = 0.5, retries: int = 3,
-                 ask_slots: bool = True, ardupilot_stream_hz: int = 10):
+                 ask_slots: bool = True, ardupilot_stream_hz: int = 10, confirm_s: float = 2.5):
         self.sender = sender
+        self.confirm_s = confirm_s
         self.robots = robots
         self.timeout_s = timeout_s
         self.retries = retries
@@ -170,26 +204,29 @@ class Guidance:
         self._lock = threading.Lock()
         self.results: list[CommandResult] = []  # most recent last, bounded
         self.stray_acks = 0  # ACKs for nothing we sent
+        self._greet: set[int] = set()  # new robots, asked for their parameters on their next frame
 
     def start(self, sysid: int, action: str) -> _Pending:
         """Send a command and return at once; `poll` retries, `on_frame` completes it."""
         robot = self.robots.get(sysid)
         now = time.monotonic()
-        command, params = encode_action(action, getattr(robot, "mav_autopilot", None),
-                                        getattr(robot, "mav_type", None))
+        autopilot = getattr(robot, "mav_autopilot", None)
+        command, params = encode_action(action, autopilot, getattr(robot, "mav_type", None))
         action = ALIASES.get(action, action)
         link = robot.link.last_link if robot is not None else ""
-        p = _Pending(sysid, action, command, params, link, now, now + self.timeout_s)
-        if not link:
-            self._finish(p, "unsent", None, now)
+        p = _Pending(sysid, action, command, params, link, now, now + self.timeout_s,
+                     commanded_mode(command, params, autopilot))
+        why = f"uav{sysid} unknown (no heartbeat heard)" if not link else self.sender.unreachable(link, sysid)
+        if why:
+            self._finish(p, "unsent", None, now, why)
             return p
         with self._lock:  # before sending: an ACK read by another thread must find it
             previous = self._pending.get((sysid, command))
             self._pending[(sysid, command)] = p
         if previous is not None:  # a newer command supersedes it (outside the lock: _finish takes it)
-            self._finish(previous, "timed_out", None, now)
+            self._finish(previous, "superseded", None, now)
         if not self._send(p):
-            self._finish(p, "unsent", None, now)
+            self._finish(p, "unsent", None, now, f"could not send on {link}")
         return p
 
     def command(self, sysid: int, action: str, pump: Callable[[float], None] | None = None) -> CommandResult:
@@ -211,17 +248,30 @@ class Guidance:
         with self._lock:
             late = [p for p in self._pending.values() if now >= p.deadline]
         for p in late:
-            if p.attempts > self.retries:
+            if p.acked:
+                robot = self.robots.get(p.sysid)
+                self._finish(p, "unconfirmed", p.acked, now,
+                             f"ACK accepted, but the heartbeat reports {getattr(robot, 'mode', None)}, "
+                             f"not the {p.action} mode, {self.confirm_s:g} s later")
+            elif p.attempts > self.retries:
                 self._finish(p, "timed_out", None, now)
             else:
                 p.attempts += 1
                 p.deadline = now + self.timeout_s
                 log.info("uav%d %s: no ACK, attempt %d", p.sysid, p.action, p.attempts)
                 if not self._send(p):
-                    self._finish(p, "unsent", None, now)
+                    self._finish(p, "unsent", None, now, f"could not send on {p.link}")
 
     def on_frame(self, chunk: RawChunk, frame: Frame) -> None:
-        if frame.msgid != _COMMAND_ACK or frame.compid != 1:
+        self.sender.heard(chunk, frame)  # before any reply: the ingest passed this frame as valid
+        if frame.sysid in self._greet:
+            self._greet.discard(frame.sysid)
+            self._ask_new_robot(frame.sysid)
+        if frame.compid != 1:
+            return
+        if frame.msgid == _HEARTBEAT:
+            self._heartbeat(frame.sysid, frame.msg.custom_mode)
+        if frame.msgid != _COMMAND_ACK:
             return
         ack = frame.msg
         if ack.target_system not in (0, self.sender.sysid):
@@ -237,11 +287,30 @@ class Guidance:
             return
         name = mav.enums["MAV_RESULT"][ack.result].name if ack.result in mav.enums["MAV_RESULT"] \
             else str(ack.result)
-        self._finish(p, "accepted" if ack.result == mav.MAV_RESULT_ACCEPTED else "rejected", name, now)
+        if ack.result != mav.MAV_RESULT_ACCEPTED:
+            self._finish(p, "rejected", name, now)
+        elif p.mode is None or p.mode_seen:
+            self._finish(p, "accepted", name, now)
+        else:  # wait for the heartbeat to show the mode; no more resends
+            p.acked = name
+            p.deadline = now + self.confirm_s
+
+    def _heartbeat(self, sysid: int, custom_mode: int) -> None:
+        with self._lock:
+            p = self._pending.get((sysid, mav.MAV_CMD_DO_SET_MODE))
+        if p is None or p.mode != custom_mode:
+            return
+        p.mode_seen = True
+        if p.acked:
+            self._finish(p, "accepted", p.acked, time.monotonic())
 
     def on_robot(self, sysid: int, event: str) -> None:
+        if event == "new":  # asked on its next frame, once that frame has taught the link its address
+            self._greet.add(sysid)
+
+    def _ask_new_robot(self, sysid: int) -> None:
         robot = self.robots.get(sysid)
-        if event != "new" or robot is None or not robot.link.last_link:
+        if robot is None or not robot.link.last_link:
             return
         if self.ask_slots:
             self.request_params(sysid)
@@ -265,14 +334,14 @@ class Guidance:
         msg = mav.MAVLink_command_long_message(p.sysid, 1, p.command, p.attempts - 1, *p.params)
         return self.sender.send(p.link, msg, p.sysid)
 
-    def _finish(self, p: _Pending, outcome: str, result: str | None, now: float) -> None:
+    def _finish(self, p: _Pending, outcome: str, result: str | None, now: float, reason: str | None = None) -> None:
         with self._lock:
             if self._pending.get((p.sysid, p.command)) is p:
                 del self._pending[(p.sysid, p.command)]
             if p.done.is_set():
                 return
             p.result = CommandResult(p.sysid, p.action, p.command, outcome, result, p.attempts,
-                                     now - p.started)
+                                     now - p.started, reason)
             self.results.append(p.result)
             del self.results[:-100]
             p.done.set()

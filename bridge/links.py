@@ -9,9 +9,14 @@ Connection strings are pymavlink `mavutil` URLs, so what works with MAVProxy wor
     DEVICE[,BAUD] or DEVICE:BAUD   serial port (default 57600 baud), e.g. /dev/ttyUSB0,921600
     PATH.tlog / PATH.mcap          a recording, read through bridge.tlog / bridge.mcap_log
 
-A UDP link remembers which address each system id last spoke from, so a command for robot 3 on a
-port that carries the whole team (14550) goes to robot 3, not to whoever spoke last; without a system
-id it goes to the last peer, as mavutil does. A chunk is one datagram (UDP) or one read (stream).
+A `udpin` link sends to the address each system id last sent a *valid* frame from (CRC checked,
+and signed where signing is required): the link cannot judge frames, so it learns an address only
+when told (`learn`, called by `guidance.Sender.heard` for each frame the ingest passed on). A chunk
+carries its datagram's `peer` address for that. A command for robot 3 on a port that carries the
+whole team (14550) goes to robot 3; a system never validly heard on the link is refused
+(`unreachable` says why), never sent to whoever spoke last. Without a system id a send goes to the
+last valid peer, as mavutil does. `udpout` always sends to its configured address. A chunk is one
+datagram (UDP) or one read (stream).
 
 Failures are `LinkError`s with a one-line message (bad string, port in use, refused connection,
 missing file); a link that drops while running is counted and, for TCP, retried.
@@ -46,15 +51,6 @@ def _host_port(rest: str, url: str) -> tuple[str, int]:
     return host or "0.0.0.0", int(port)
 
 
-def _sysid_of(data: bytes) -> int | None:
-    """System id in the header of the first frame of a datagram."""
-    if len(data) >= 6 and data[0] == 0xFD:
-        return data[5]
-    if len(data) >= 4 and data[0] == 0xFE:
-        return data[3]
-    return None
-
-
 class Link:
     """Base of every link: a name, `read`, `send`, `close`, and counts."""
 
@@ -79,6 +75,13 @@ class Link:
         """Send bytes; True if they left. `sysid` picks the peer on a shared UDP port."""
         raise NotImplementedError
 
+    def learn(self, sysid: int, peer: tuple[str, int] | None) -> None:
+        """A valid frame from `sysid` arrived from `peer` (only UDP links use it)."""
+
+    def unreachable(self, sysid: int | None) -> str | None:
+        """Why a send to `sysid` cannot go out now, or None if it can."""
+        return None
+
     def close(self) -> None:
         pass
 
@@ -98,10 +101,10 @@ class Link:
         self.bytes_out += len(data)
         return True
 
-    def _chunk(self, data: bytes) -> RawChunk:
+    def _chunk(self, data: bytes, peer: tuple[str, int] | None = None) -> RawChunk:
         self.chunks_in += 1
         self.bytes_in += len(data)
-        return RawChunk(self.name, time.time_ns(), data)
+        return RawChunk(self.name, time.time_ns(), data, peer=peer)
 
     def _wait(self, timeout: float) -> bool:
         fd = self.fileno()
@@ -120,8 +123,8 @@ class UdpLink(Link):
         super().__init__(name)
         self.listen = listen
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.peers: dict[int, tuple[str, int]] = {}  # sysid -> address it last sent from
-        self.last_peer: tuple[str, int] | None = None
+        self.peers: dict[int, tuple[str, int]] = {}  # sysid -> address of its last valid frame
+        self.last_peer: tuple[str, int] | None = None  # udpin: of the last valid frame; udpout: fixed
         try:
             if listen:
                 self.sock.bind((host, port))
@@ -152,15 +155,29 @@ class UdpLink(Link):
             except OSError:  # e.g. ICMP port unreachable reported on the next read
                 self.drops += 1
                 break
-            self.last_peer = addr
-            sysid = _sysid_of(data)
-            if sysid is not None:
-                self.peers[sysid] = addr
-            out.append(self._chunk(data))
+            out.append(self._chunk(data, addr))
         return out
 
+    def learn(self, sysid: int, peer: tuple[str, int] | None) -> None:
+        if peer is not None and self.listen:
+            self.peers[sysid] = self.last_peer = peer
+
+    def unreachable(self, sysid: int | None) -> str | None:
+        if not self.listen:
+            return None
+        if sysid is None:
+            return None if self.last_peer else f"no valid frame heard on {self.name} yet"
+        if sysid not in self.peers:
+            return f"system {sysid} never heard (validly) on {self.name}: not sending to another peer"
+        return None
+
+    def _address(self, sysid: int | None) -> tuple[str, int] | None:
+        if not self.listen:
+            return self.last_peer
+        return self.last_peer if sysid is None else self.peers.get(sysid)
+
     def send(self, data: bytes, sysid: int | None = None) -> bool:
-        addr = self.peers.get(sysid, self.last_peer) if sysid is not None else self.last_peer
+        addr = self._address(sysid)
         if addr is None:
             self.send_failures += 1
             return False
@@ -435,6 +452,17 @@ class LinkSet:
     def send(self, link_name: str, data: bytes, sysid: int | None = None) -> bool:
         link = self.links.get(link_name)
         return link.send(data, sysid) if link is not None else False
+
+    def learn(self, link_name: str, sysid: int, peer: tuple[str, int] | None) -> None:
+        """A valid frame from `sysid` came in on `link_name` from `peer` (see the module docstring)."""
+        link = self.links.get(link_name)
+        if link is not None:
+            link.learn(sysid, peer)
+
+    def unreachable(self, link_name: str, sysid: int | None) -> str | None:
+        """Why a send to `sysid` on `link_name` cannot go out now, or None if it can."""
+        link = self.links.get(link_name)
+        return f"no link {link_name!r}" if link is None else link.unreachable(sysid)
 
     @property
     def exhausted(self) -> bool:

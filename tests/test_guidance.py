@@ -198,18 +198,87 @@ def test_a_newer_command_of_the_same_kind_supersedes_the_pending_one():
         worker.start()
         worker.join(5.0)
         assert not worker.is_alive(), "start() hung superseding a pending command"
-        assert out["hold"].result.outcome == "timed_out" and not out["rtl"].done.is_set()
+        assert out["hold"].result.outcome == "superseded" and not out["rtl"].done.is_set()
         got = [m for m in received(vehicle, 0.1) if m.get_type() == "COMMAND_LONG"]
         assert [m.param3 for m in got] == [3.0, 5.0]  # both went out
 
 
 def test_an_ack_arriving_while_the_command_is_being_sent_completes_it():
     px4 = SimVehicle(7)
-    ack = px4.pack(mav.MAVLink_command_ack_message(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_ACCEPTED,
+    ack = px4.pack(mav.MAVLink_command_ack_message(mav.MAV_CMD_NAV_LAND, mav.MAV_RESULT_ACCEPTED,
                                                    target_system=250, target_component=190))
     (ack_frame,) = FrameParser().parse(ack)
     with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
         # the vehicle answers before send() has even returned (another thread feeding the Ingest)
         bridge.guidance.sender.on_tx = lambda chunk: bridge.guidance.on_frame(chunk, ack_frame)
-        result = bridge.guidance.command(7, "hold", pump=bridge.pump)
+        result = bridge.guidance.command(7, "land", pump=bridge.pump)
     assert result.accepted and result.attempts == 1 and bridge.guidance.stray_acks == 0
+
+
+def test_a_junk_datagram_naming_a_robot_does_not_redirect_its_commands():
+    px4 = SimVehicle(3)
+    with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle), \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
+        attacker.bind(("127.0.0.1", 0))
+        port = bridge.links.links[next(iter(bridge.links.links))].local_port
+        attacker.sendto(bytes.fromhex("fd000000000300000000"), ("127.0.0.1", port))  # header of "sysid 3", no CRC
+        bridge.pump_until(lambda: bridge.ingest.stats.parse.truncated + bridge.ingest.stats.parse.garbage_bytes > 0, 2)
+        bridge.guidance.start(3, "hold")
+        got = [m for m in received(vehicle, 0.2) if m.get_type() == "COMMAND_LONG"]
+        attacker.setblocking(False)
+        stolen = []
+        try:
+            while True:
+                stolen.append(attacker.recv(1000))
+        except BlockingIOError:
+            pass
+    assert len(got) == 1 and got[0].target_system == 3
+    assert stolen == []
+
+
+def test_a_command_for_a_system_never_validly_heard_on_its_link_is_unsent_with_a_reason():
+    px4 = SimVehicle(7)
+    with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
+        link = next(iter(bridge.links.links.values()))
+        link.peers.pop(7)  # as if its address had never been learned from a valid frame
+        result = bridge.guidance.command(7, "hold", pump=bridge.pump)
+        assert received(vehicle, 0.2) == [] or all(m.get_type() != "COMMAND_LONG" for m in received(vehicle, 0.1))
+    assert result.outcome == "unsent" and "never heard" in result.reason and "7" in result.reason
+    assert "never heard" in str(result)
+
+
+HOLD_MODE, RTL_MODE = 0x03040000, 0x05040000  # PX4 custom_mode: AUTO.LOITER, AUTO.RTL
+
+
+def test_a_late_ack_of_a_superseded_hold_does_not_confirm_the_rtl():
+    px4 = SimVehicle(7)
+    ack = px4.pack(mav.MAVLink_command_ack_message(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_ACCEPTED,
+                                                   target_system=250, target_component=190))
+    with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
+        port = next(iter(bridge.links.links.values())).local_port
+        hold = bridge.guidance.start(7, "hold")
+        rtl = bridge.guidance.start(7, "rtl")
+        vehicle.sendto(ack, ("127.0.0.1", port))  # the hold's ACK, late: the vehicle is in hold
+        t0 = time.monotonic()
+        while not rtl.done.is_set() and time.monotonic() - t0 < 10:
+            vehicle.sendto(px4.heartbeat(custom_mode=HOLD_MODE), ("127.0.0.1", port))
+            bridge.pump(0.05)
+            bridge.guidance.poll()
+    assert hold.result.outcome == "superseded"
+    assert rtl.result.outcome == "unconfirmed" and rtl.result.result == "MAV_RESULT_ACCEPTED"
+    assert "LOITER" in rtl.result.reason
+
+
+def test_a_mode_command_is_accepted_once_the_heartbeat_shows_the_mode():
+    px4 = SimVehicle(7)
+    ack = px4.pack(mav.MAVLink_command_ack_message(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_ACCEPTED,
+                                                   target_system=250, target_component=190))
+    with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
+        port = next(iter(bridge.links.links.values())).local_port
+        rtl = bridge.guidance.start(7, "rtl")
+        vehicle.sendto(ack, ("127.0.0.1", port))
+        bridge.pump_until(lambda: bridge.ingest.stats.frames >= 2, 2)
+        assert not rtl.done.is_set()  # ACK alone: not yet
+        vehicle.sendto(px4.heartbeat(custom_mode=RTL_MODE), ("127.0.0.1", port))
+        assert bridge.pump_until(rtl.done.is_set, 2)
+    assert rtl.result.outcome == "accepted"

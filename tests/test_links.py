@@ -32,6 +32,8 @@ def test_udpin_reads_datagrams_and_replies_to_each_systems_own_address():
         while len(got) < 2:
             got += link.read(1.0)
         assert {c.data[5] for c in got} == {1, 2} and all(c.recv_ns > 0 and not c.tx for c in got)
+        for c in got:  # what guidance.Sender.heard does for each frame the ingest passed
+            link.learn(c.data[5], c.peer)
         assert link.send(b"to-one", sysid=1)
         senders[1].settimeout(2)
         assert senders[1].recv(100) == b"to-one"
@@ -201,6 +203,8 @@ def test_linkset_reads_several_links_at_once():
             if len(got) == 3:
                 break
         assert sorted(c.link for c in got) == sorted(f"udpin:127.0.0.1:{p}" for p in ports)
+        for c in got:
+            links.learn(c.link, c.data[5], c.peer)
         assert links.send(f"udpin:127.0.0.1:{ports[0]}", b"x", sysid=1)
         assert not links.send("udpin:nowhere:1", b"x")
         assert links.read(0.05) == []  # nothing more: returns after the timeout
@@ -228,3 +232,20 @@ def test_read_from_another_thread_while_sending():
         stop.set()
         t.join()
         assert len(got) == 200
+
+
+def test_udpin_learns_addresses_only_when_told_a_frame_was_valid():
+    port = free_udp_port()
+    with open_link(f"udpin:127.0.0.1:{port}") as link, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.sendto(bytes.fromhex("fd000000000900000000"), ("127.0.0.1", port))
+        got = []
+        while not got:
+            got += link.read(1.0)
+        assert got[0].peer == s.getsockname()
+        assert not link.send(b"x", sysid=9) and not link.send(b"x")  # nothing valid heard yet
+        assert "never heard" in link.unreachable(9)
+        link.learn(9, got[0].peer)
+        assert link.unreachable(9) is None and link.send(b"x", sysid=9)
+        s.settimeout(2)
+        assert s.recv(10) == b"x"
