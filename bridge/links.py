@@ -23,10 +23,12 @@ missing file); a link that drops while running is counted and, for TCP, retried.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import select
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -190,9 +192,19 @@ class UdpLink(Link):
 # ---------------------------------------------------------------- TCP
 
 class TcpLink(Link):
-    """tcp: connects out and reconnects after a drop; tcpin: serves one client at a time."""
+    """tcp: connects out and reconnects after a drop; tcpin: serves one client at a time.
+
+    Nothing here blocks the read loop that serves every link: a (re)connection is a non-blocking
+    connect whose completion `read` checks (given up after `connect_timeout_s`, retried every
+    `reconnect_s`), and `send` queues what the socket does not take at once (up to `max_queue`
+    bytes; a frame that does not fit is refused whole) for `flush`, which the read loop calls when
+    the socket is writable. Sends and flushes hold one lock, so frames from several threads never
+    interleave on the stream. Only opening a `tcp:` link waits, up to `connect_timeout_s`, so that a
+    refused or unreachable peer is an error at start."""
 
     reconnect_s = 1.0  # pause between reconnection attempts
+    connect_timeout_s = 2.0
+    max_queue = 1 << 18  # bytes waiting to be written
 
     def __init__(self, name: str, host: str, port: int, listen: bool):
         super().__init__(name)
@@ -200,6 +212,10 @@ class TcpLink(Link):
         self.listen = listen
         self.sock: socket.socket | None = None
         self.server: socket.socket | None = None
+        self.connect_attempts = 0
+        self._connecting_since: float | None = None  # a connect() in flight since (monotonic)
+        self._out = bytearray()
+        self._lock = threading.Lock()
         self._next_try = 0.0
         if listen:
             self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -211,25 +227,58 @@ class TcpLink(Link):
                 self.server.close()
                 raise LinkError(f"cannot open {name}: {e.strerror or e}") from None
             self.server.setblocking(False)
-        elif not self._connect():
+            return
+        try:  # resolved once: a name lookup in the read loop could block it
+            self._family, _, _, _, self._sockaddr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+        except OSError as e:
+            raise LinkError(f"cannot open {name}: {e.strerror or e}") from None
+        self._start_connect()
+        deadline = time.monotonic() + self.connect_timeout_s
+        while self._connecting_since is not None and time.monotonic() < deadline:
+            self._poll_connect(deadline - time.monotonic())
+        if not self.connected:
+            self.close()
             raise LinkError(f"cannot open {name}: connection refused or unreachable")
 
-    def _connect(self) -> bool:
+    @property
+    def connected(self) -> bool:
+        return self.sock is not None and self._connecting_since is None
+
+    def _start_connect(self) -> None:
+        self.connect_attempts += 1
+        self._next_try = time.monotonic() + self.reconnect_s
+        sock = socket.socket(self._family, socket.SOCK_STREAM)
+        sock.setblocking(False)
+        err = sock.connect_ex(self._sockaddr)
+        if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EAGAIN):
+            sock.close()
+            return
+        with self._lock:
+            self.sock, self._connecting_since = sock, time.monotonic()
+
+    def _poll_connect(self, timeout: float) -> None:
+        """Complete, fail or give up a connection in flight (waits at most `timeout`)."""
         try:
-            self.sock = socket.create_connection(self.addr, timeout=2.0)
-        except OSError:
-            self.sock = None
-            return False
-        self.sock.setblocking(False)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return True
+            writable = select.select([], [self.sock], [], max(0.0, timeout))[1]
+        except (OSError, ValueError):
+            writable = []
+        err = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) if writable else 0
+        if writable and not err:
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._connecting_since = None
+            if self.connect_attempts > 1:
+                log.info("%s: reconnected", self.name)
+        elif err or time.monotonic() - self._connecting_since > self.connect_timeout_s:
+            with self._lock:
+                self.sock.close()
+                self.sock = self._connecting_since = None
 
     def fileno(self) -> int | None:
-        if self.sock is not None:
+        if self.connected:
             return self.sock.fileno()
-        if self.server is not None:
+        if self.server is not None and self.sock is None:
             return self.server.fileno()
-        return -1  # waiting to reconnect: nothing to wait on
+        return -1  # connecting or waiting to reconnect: read() checks without waiting
 
     def read(self, timeout: float = 0.0) -> list[RawChunk]:
         if self.sock is None:
@@ -237,19 +286,25 @@ class TcpLink(Link):
                 if not self._wait(timeout):
                     return []
                 try:
-                    self.sock, _ = self.server.accept()
-                    self.sock.setblocking(False)
+                    sock, _ = self.server.accept()
                 except OSError:
                     return []
+                sock.setblocking(False)
+                with self._lock:
+                    self.sock = sock
             else:
-                if time.monotonic() < self._next_try:
-                    time.sleep(min(timeout, max(0.0, self._next_try - time.monotonic())))
+                wait = self._next_try - time.monotonic()
+                if wait > 0:  # a LinkSet reads with timeout 0: it never sleeps here
+                    time.sleep(min(timeout, wait))
                     return []
-                self._next_try = time.monotonic() + self.reconnect_s
-                if not self._connect():
-                    return []
-                log.info("%s: reconnected", self.name)
-        if not self._wait(timeout):
+                self._start_connect()
+                return []
+        if self._connecting_since is not None:
+            self._poll_connect(timeout)
+            return []
+        if self._out:
+            self.flush()
+        if not self._wait(timeout) or self.sock is None:
             return []
         try:
             data = self.sock.recv(_READ_SIZE)
@@ -265,25 +320,58 @@ class TcpLink(Link):
     def _drop(self) -> None:
         self.drops += 1
         log.warning("%s: connection closed by the other end", self.name)
-        if self.sock is not None:
-            self.sock.close()
-        self.sock = None
+        with self._lock:
+            if self.sock is not None:
+                self.sock.close()
+            self.sock = self._connecting_since = None
+            self._out.clear()  # a frame cut by the drop must not open the next connection
         self._next_try = time.monotonic() + self.reconnect_s
 
+    def unreachable(self, sysid: int | None) -> str | None:
+        return None if self.connected else f"{self.name} is not connected"
+
+    @property
+    def pending_out(self) -> bool:
+        return bool(self._out) and self.connected
+
     def send(self, data: bytes, sysid: int | None = None) -> bool:
-        if self.sock is None:
-            self.send_failures += 1
-            return False
-        if self._transmit(self.sock.sendall, data):
-            return True
-        self._drop()
-        return False
+        with self._lock:
+            if not self.connected or len(self._out) + len(data) > self.max_queue:
+                self.send_failures += 1
+                return False
+            self._out += data
+            ok = self._write()
+        if not ok:
+            self._drop()
+        return ok
+
+    def flush(self) -> None:
+        """Write what the socket takes of the queue, without waiting."""
+        with self._lock:
+            ok = self.connected and self._write()
+        if not ok and self.sock is not None:
+            self._drop()
+
+    def _write(self) -> bool:
+        """Write the queue until the socket would block (call with the lock); False if it broke."""
+        while self._out:
+            try:
+                n = self.sock.send(self._out)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError:
+                self.send_failures += 1
+                return False
+            self.bytes_out += n
+            del self._out[:n]
+        return True
 
     def close(self) -> None:
-        for s in (self.sock, self.server):
-            if s is not None:
-                s.close()
-        self.sock = self.server = None
+        with self._lock:
+            for s in (self.sock, self.server):
+                if s is not None:
+                    s.close()
+            self.sock = self.server = self._connecting_since = None
 
 
 # ---------------------------------------------------------------- serial
@@ -439,10 +527,13 @@ class LinkSet:
             else:
                 out.extend(lk.read(0.0))  # a dropped TCP client: let it try to reconnect
         if waiting:
+            flushing = [fd for fd, lk in waiting.items() if getattr(lk, "pending_out", False)]
             try:
-                ready, _, _ = select.select(list(waiting), [], [], 0.0 if out else timeout)
+                ready, writable, _ = select.select(list(waiting), flushing, [], 0.0 if out else timeout)
             except (OSError, ValueError):
-                ready = []
+                ready, writable = [], []
+            for fd in writable:
+                waiting[fd].flush()
             for fd in ready:
                 out.extend(waiting[fd].read(0.0))
         elif not out and timeout:

@@ -4,11 +4,14 @@ from __future__ import annotations
 import os
 import socket
 import threading
+import time
 
 import pytest
 from conftest import free_udp_port
+from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge.bench_ingest import SimVehicle
+from bridge.decode import FrameParser
 from bridge.ingest import Ingest
 from bridge.links import FileLink, LinkError, LinkSet, SerialLink, TcpLink, UdpLink, open_link
 from sitl_fake import FakeSitl, SitlConfig
@@ -91,7 +94,7 @@ def test_tcp_client_reconnects_after_the_other_end_hangs_up():
             assert client.drops == 1 and not client.send(b"lost")
             for _ in range(30):  # it tries again after its reconnect pause (1 s)
                 client.read(0.1)
-                if client.sock is not None:
+                if client.connected:
                     break
             conn, _ = server.accept()  # it came back
             assert client.send(b"again") and conn.recv(10) == b"again"
@@ -249,3 +252,120 @@ def test_udpin_learns_addresses_only_when_told_a_frame_was_valid():
         assert link.unreachable(9) is None and link.send(b"x", sysid=9)
         s.settimeout(2)
         assert s.recv(10) == b"x"
+
+
+def blackhole(port: int) -> tuple[socket.socket, socket.socket]:
+    """A listener on 127.0.0.1:port that never accepts, its one-place backlog filled: further
+    connection attempts get no answer (their SYNs are dropped), like a peer behind a firewall."""
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", port))
+    server.listen(0)
+    filler = socket.socket()
+    filler.setblocking(False)
+    filler.connect_ex(("127.0.0.1", port))
+    return server, filler
+
+
+def test_a_blackholed_tcp_peer_does_not_delay_a_udp_link():
+    with socket.socket() as server:
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        port = server.getsockname()[1]
+        tcp = open_link(f"tcp:127.0.0.1:{port}")
+        conn, _ = server.accept()
+    tcp.reconnect_s = 0.2
+    udp_port = free_udp_port()
+    links = LinkSet([tcp, open_link(f"udpin:127.0.0.1:{udp_port}")])
+    hole = blackhole(port)
+    conn.close()  # the peer hangs up; every reconnection attempt now meets the black hole
+    stop = threading.Event()
+
+    def vehicle() -> None:  # a datagram every 5 ms carrying its send time
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            while not stop.wait(0.005):
+                s.sendto(time.monotonic_ns().to_bytes(8, "little"), ("127.0.0.1", udp_port))
+
+    sender = threading.Thread(target=vehicle)
+    sender.start()
+    delays = []
+    try:
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            for c in links.read(0.1):
+                if c.link.startswith("udp"):
+                    delays.append((time.monotonic_ns() - int.from_bytes(c.data[:8], "little")) / 1e6)
+    finally:
+        stop.set()
+        sender.join()
+        links.close()
+        for s in hole:
+            s.close()
+    assert tcp.drops == 1 and len(delays) > 200
+    assert max(delays) < 50, f"a UDP frame waited {max(delays):.0f} ms behind the TCP reconnection"
+    assert tcp.connect_attempts >= 3  # it kept trying meanwhile, without blocking
+
+
+def test_a_slow_tcp_reader_gets_whole_frames_only_and_the_link_stays_up():
+    frame = SimVehicle(1).pack(mav.MAVLink_statustext_message(6, b"x" * 50))
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        link = open_link(f"tcp:127.0.0.1:{server.getsockname()[1]}")
+        conn, _ = server.accept()
+    with link, conn:
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        link.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        accepted = sum(link.send(frame) for _ in range(20000))  # the peer reads nothing meanwhile
+        assert link.drops == 0 and 0 < accepted < 20000  # a full queue refuses whole frames
+        conn.setblocking(False)
+        got = bytearray()
+        deadline = time.monotonic() + 10
+        while len(got) < accepted * len(frame) and time.monotonic() < deadline:
+            link.read(0.01)  # the read loop finishes the queued writes
+            try:
+                got += conn.recv(1 << 16)
+            except BlockingIOError:
+                pass
+        parser = FrameParser()
+        frames = parser.parse(bytes(got))
+        assert len(frames) == accepted and parser.counts.crc_errors == 0 and parser.counts.garbage_bytes == 0
+        assert link.drops == 0
+
+
+def test_sends_from_several_threads_never_interleave_on_a_tcp_stream():
+    from bridge.guidance import Sender
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        link = open_link(f"tcp:127.0.0.1:{server.getsockname()[1]}")
+        conn, _ = server.accept()
+    links = LinkSet([link])
+    sender = Sender(links)
+    msg = mav.MAVLink_statustext_message(6, b"y" * 50)
+
+    def burst() -> None:
+        for _ in range(300):
+            while not sender.send(link.name, msg):  # a full queue refuses; the reader drains it
+                time.sleep(0.001)
+
+    with links, conn:
+        workers = [threading.Thread(target=burst) for _ in range(4)]
+        for w in workers:
+            w.start()
+        conn.settimeout(0.5)
+        got = bytearray()
+        try:
+            while True:
+                links.read(0.0)
+                got += conn.recv(1 << 16)
+        except socket.timeout:
+            pass
+        for w in workers:
+            w.join()
+    parser = FrameParser()
+    frames = parser.parse(bytes(got))
+    assert len(frames) == 1200 and parser.counts.crc_errors == 0 and parser.counts.garbage_bytes == 0
+    assert [f.seq for f in frames] == [i % 256 for i in range(1200)]  # packed and written in one order
