@@ -118,6 +118,8 @@ class Sender:
         where this sysid's commands go on that link."""
         self.links.learn(chunk.link, frame.sysid, chunk.peer)
 
+    on_frame = heard  # an ingest listener by itself, where no Guidance is (Guidance calls heard)
+
     def unreachable(self, link_name: str, sysid: int | None) -> str | None:
         """Why a message for `sysid` on `link_name` cannot be sent now, or None."""
         return self.links.unreachable(link_name, sysid)

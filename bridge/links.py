@@ -34,6 +34,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from bridge.frames import RawChunk
+from bridge.mcap_log import ChunkRefused
 
 log = logging.getLogger(__name__)
 
@@ -447,12 +448,15 @@ class FileLink(Link):
         except (ValueError, OSError) as e:
             raise LinkError(f"cannot open {name}: {str(e).splitlines()[0]}") from None
         self._chunks: Iterator[RawChunk] | None = chunks
+        self._refused: str | None = None  # a hostile chunk stopped the file: an error, not an end
 
     @property
     def exhausted(self) -> bool:
-        return self._chunks is None
+        return self._chunks is None and self._refused is None
 
     def read(self, timeout: float = 0.0) -> list[RawChunk]:
+        if self._refused is not None:
+            raise LinkError(f"cannot read {self.name}: {self._refused}")
         out, self._first = self._first, []
         if self._chunks is None:
             time.sleep(timeout)
@@ -462,6 +466,9 @@ class FileLink(Link):
                 out.append(next(self._chunks))
         except StopIteration:
             self._chunks = None
+        except ChunkRefused as e:  # what was read is kept; the next read reports it
+            self._chunks = None
+            self._refused = str(e)
         except Exception as e:  # a malformed file: what was read is kept, the rest is reported
             self._chunks = None
             self.drops += 1

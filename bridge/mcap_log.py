@@ -29,8 +29,8 @@ import zstandard
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, DataEnd, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -301,12 +301,51 @@ _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size,
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
-_MAX_CHUNK = 1 << 32  # as the mcap library's record size limit
-_DECOMPRESS = {
-    "": lambda data, size: data,
-    "zstd": lambda data, size: zstandard.decompress(data, size),
-    "lz4": lambda data, size: lz4.frame.decompress(data),
-}
+# Decompression bounds. A chunk may inflate to at most MAX_CHUNK_BYTES, and to at most MAX_RATIO
+# times its compressed size (RATIO_FLOOR for small chunks); our recorder's chunks are at most 1 MiB
+# and compress 3-10x. A chunk that claims more, or inflates past its claim, is refused before (or
+# while) it is decompressed, never allocated.
+MAX_CHUNK_BYTES = 64 << 20
+MAX_RATIO = 256
+RATIO_FLOOR = 1 << 20
+
+
+class ChunkRefused(LogFormatError):
+    """A chunk whose decompression would pass the bounds: a hostile or broken file, refused."""
+
+
+def chunk_limit(compressed: int) -> int:
+    """The most bytes a chunk of `compressed` bytes may inflate to."""
+    return min(MAX_CHUNK_BYTES, max(RATIO_FLOOR, MAX_RATIO * compressed))
+
+
+def inflate(compression: str, data: bytes, size: int) -> bytes:
+    """A chunk's records from its compressed `data` and claimed uncompressed `size`, decompressed by
+    streaming decompressors that stop one byte past the claim. ChunkRefused if the claim is past
+    `chunk_limit` or the data inflates past the claim; ValueError if the data is damaged."""
+    if compression == "":
+        return data
+    if compression not in ("zstd", "lz4"):
+        raise ValueError(f"unsupported compression {compression!r}")
+    limit = chunk_limit(len(data))
+    if size > limit:
+        raise ChunkRefused(f"claims {size} bytes uncompressed from {len(data)} compressed "
+                           f"(at most {limit} accepted)")
+    if compression == "zstd":
+        with zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True) as reader:
+            parts, got = [], 0
+            while got <= size:
+                part = reader.read(size + 1 - got)
+                if not part:
+                    break
+                parts.append(part)
+                got += len(part)
+        out = b"".join(parts)
+    else:
+        out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
+    if len(out) > size:
+        raise ChunkRefused(f"inflates past the {size} bytes it claims")
+    return out
 
 
 @dataclass(frozen=True)
@@ -329,7 +368,9 @@ class McapRawReader:
     Walks the records itself rather than through the mcap library's summary: a file cut short by
     a killed writer has no summary, and this way every complete chunk is still read (the damaged
     tail is reported in `cut_short`, and logged) without recovering the file first. Chunks are
-    CRC-checked. Other topics are skipped without decoding them.
+    CRC-checked and inflated within the bounds of `inflate`: a chunk past them raises ChunkRefused
+    (naming its offset) out of the iteration, after the chunks before it. Other topics are skipped
+    without decoding them.
     """
 
     def __init__(self, path: str | Path):
@@ -365,6 +406,8 @@ class McapRawReader:
                         yield from self._messages(head + body, channels)
                     elif op in (Opcode.DATA_END, Opcode.FOOTER):
                         return
+                except ChunkRefused as err:  # not damage to read past: the file is refused
+                    raise ChunkRefused(f"{self.path}: chunk at byte {at} refused: {err}") from None
                 except (ValueError, struct.error, zstandard.ZstdError, RuntimeError) as err:
                     # CRC failures, bad compression, records that do not parse: damage, not a crash
                     self._stop(f"damaged record at byte {at} (opcode {op:#x}): {err}")
@@ -385,12 +428,7 @@ class McapRawReader:
         start = 40 + clen
         if start + dlen > len(body):
             raise ValueError("chunk data longer than its record")
-        decompress = _DECOMPRESS.get(compression)
-        if decompress is None:
-            raise ValueError(f"unsupported compression {compression!r}")
-        if size > _MAX_CHUNK:
-            raise ValueError(f"chunk claims {size} bytes uncompressed")
-        data = decompress(body[start : start + dlen], size)
+        data = inflate(compression, body[start : start + dlen], size)
         if crc and zlib.crc32(data) != crc:
             raise ValueError("chunk CRC mismatch")
         return data
@@ -455,6 +493,7 @@ class RecoverReport:
     complete: bool  # the source was already a finished file
     error: str | None  # why reading stopped early, if it did
     dropped_bytes: int  # bytes of the source after the last record copied
+    refused: bool = False  # it stopped at a chunk past the decompression bounds (a hostile file)
 
 
 class _Clamped:
@@ -473,13 +512,13 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
 
     Schemas, channels, messages, metadata and attachments are copied in file order until the first
     record that is incomplete or fails its CRC (a chunk is read whole before any of its messages
-    is copied, so a damaged chunk is dropped whole); the rest is reported. Indexes and the summary
-    are rebuilt by the writer.
+    is copied, so a damaged chunk is dropped whole) or the first chunk past the decompression
+    bounds (`refused`); the rest is reported. Indexes and the summary are rebuilt by the writer.
     """
     src, dst = Path(src), Path(dst)
     _check_magic(src)
     size = src.stat().st_size
-    messages, error, complete, last_good = 0, None, False, 8
+    messages, error, complete, last_good, refused = 0, None, False, 8, False
     schemas: dict[int, int] = {}  # source id -> new id
     channels: dict[int, int] = {}
     with open(src, "rb") as f, open(dst, "wb") as out:
@@ -487,26 +526,42 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
         writer.start(library="uav-trust-monitor recover")
         try:
             # no record can be longer than the file: a damaged length must not make it read gigabytes
-            records = StreamReader(_Clamped(f, size), validate_crcs=True, record_size_limit=size).records
-            for rec in records:
-                if isinstance(rec, Schema) and rec.id not in schemas:
-                    schemas[rec.id] = writer.register_schema(rec.name, rec.encoding, rec.data)
-                elif isinstance(rec, Channel) and rec.id not in channels:
-                    channels[rec.id] = writer.register_channel(
-                        rec.topic, rec.message_encoding, schemas.get(rec.schema_id, 0), rec.metadata)
-                elif isinstance(rec, Message) and rec.channel_id in channels:
-                    writer.add_message(channels[rec.channel_id], rec.log_time, rec.data,
-                                       rec.publish_time, rec.sequence)
-                    messages += 1
-                elif isinstance(rec, Metadata):
-                    writer.add_metadata(rec.name, rec.metadata)
-                elif isinstance(rec, Attachment):
-                    writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
-                elif isinstance(rec, DataEnd):
-                    complete = True
+            records = StreamReader(_Clamped(f, size), validate_crcs=True, record_size_limit=size,
+                                   emit_chunks=True).records  # chunks inflated here, with the bounds
+            for top in records:
+                for rec in _chunk_contents(top) if isinstance(top, Chunk) else (top,):
+                    if isinstance(rec, Schema) and rec.id not in schemas:
+                        schemas[rec.id] = writer.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel) and rec.id not in channels:
+                        channels[rec.id] = writer.register_channel(
+                            rec.topic, rec.message_encoding, schemas.get(rec.schema_id, 0), rec.metadata)
+                    elif isinstance(rec, Message) and rec.channel_id in channels:
+                        writer.add_message(channels[rec.channel_id], rec.log_time, rec.data,
+                                           rec.publish_time, rec.sequence)
+                        messages += 1
+                    elif isinstance(rec, Metadata):
+                        writer.add_metadata(rec.name, rec.metadata)
+                    elif isinstance(rec, Attachment):
+                        writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+                    elif isinstance(rec, DataEnd):
+                        complete = True
+                if complete:
                     break
                 last_good = f.tell()
+        except ChunkRefused as err:
+            error, refused = f"chunk at byte {last_good} refused: {err}", True
         except (McapError, ValueError, OverflowError, struct.error, zstandard.ZstdError, RuntimeError) as err:
             error = str(err) or type(err).__name__
         writer.finish()
-    return RecoverReport(messages, complete, error, 0 if complete else size - last_good)
+    return RecoverReport(messages, complete, error, 0 if complete else size - last_good, refused)
+
+
+def _chunk_contents(chunk: Chunk) -> list:
+    """The records in a chunk, inflated within the bounds and CRC-checked (the mcap library's own
+    decompression trusts the chunk's claims)."""
+    data = inflate(chunk.compression, chunk.data, chunk.uncompressed_size)
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    return breakup_chunk(Chunk(compression="", data=data, message_end_time=chunk.message_end_time,
+                               message_start_time=chunk.message_start_time, uncompressed_crc=0,
+                               uncompressed_size=len(data)))

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from bridge.frames import RawChunk
-from bridge.mcap_log import LogFormatError, McapRawReader, Recorder, recover
+from bridge.mcap_log import ChunkRefused, LogFormatError, McapRawReader, Recorder, recover
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,12 @@ def test_mutated_files_never_crash_and_keep_the_intact_chunks(original, tmp_path
         with pytest.raises(LogFormatError):
             recover(src, dst)
         return
-    got = list(McapRawReader(src))
+    got = []
+    try:
+        for chunk in McapRawReader(src):
+            got.append(chunk)
+    except ChunkRefused:  # a flipped size field can make a chunk claim more than the bounds allow
+        pass
     if first >= first_chunk_end:  # the damage is after the first chunk and its index: that chunk survives
         assert got[:50] == chunks[:50]
     report = recover(src, dst)

@@ -77,6 +77,7 @@ def test_replay_of_a_live_recording_gives_the_live_states_and_windows(tmp_path):
         with FakeSitl(sitl_config), Recorder(path) as rec:
             live.listeners.append(rec)
             sender = Sender(links, on_tx=rec.write_raw)  # what the bridge sends is recorded as tx
+            live.listeners.append(sender)  # it learns where each robot's valid frames come from
             first = record_links(links, live, rec, duration_s=60, stop=seen.reached[4])
             hold = sender.mav.command_long_encode(2, 1, 176, 0, 1, 4, 3, math.nan, math.nan, math.nan, math.nan)
             assert sender.send(f"udpin:127.0.0.1:{base + 1}", hold, sysid=2)

@@ -34,6 +34,10 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise UsageError(f"{out} exists (use --force to overwrite)")
     report = recover(args.log, out)
+    if report.refused:
+        print(f"error: {args.log}: {report.error}; {out} keeps the {report.messages} messages before it",
+              file=sys.stderr)
+        return 1
     if report.complete:
         print(f"{args.log} was complete; copied {report.messages} messages to {out}", file=sys.stderr)
     else:
