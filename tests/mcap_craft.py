@@ -59,3 +59,21 @@ def recording_prefix(path: Path, messages: int = 40) -> tuple[bytes, list[RawChu
     finally:
         rec.close()
     return data, chunks
+
+
+def main(argv: list[str]) -> None:
+    """`python tests/mcap_craft.py DIR`: the measured hostile files, a recording's first chunk then one
+    chunk of 1 GiB: bomb-{zstd,lz4}.mcap claim 1 GiB, lie-{zstd,lz4}.mcap claim 1 MiB and inflate to 1 GiB."""
+    out = Path(argv[0])
+    out.mkdir(parents=True, exist_ok=True)
+    prefix, _ = recording_prefix(out / "prefix.mcap")
+    for compression in ("zstd", "lz4"):
+        data = bomb(compression, 1 << 30)
+        (out / f"bomb-{compression}.mcap").write_bytes(prefix + chunk_record(compression, data, 1 << 30))
+        (out / f"lie-{compression}.mcap").write_bytes(prefix + chunk_record(compression, data, 1 << 20))
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])
