@@ -303,7 +303,7 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 # Decompression bounds. A chunk may inflate to at most MAX_CHUNK_BYTES, and to at most MAX_RATIO
 # times its compressed size (RATIO_FLOOR for small chunks); our recorder's chunks are at most 1 MiB
-# and compress 3-10x. A chunk that claims more, or inflates past its claim, is refused before (or
+# and compress about 2-3x. A chunk that claims more, or inflates past its claim, is refused before (or
 # while) it is decompressed, never allocated.
 MAX_CHUNK_BYTES = 64 << 20
 MAX_RATIO = 256
