@@ -199,3 +199,13 @@ def test_the_state_file_forgets_streams_a_replay_could_not_use_anyway(tmp_path):
     again = SignatureCheck(KEY)
     assert load_timestamps(again, tmp_path / "s.json") == 1
     assert FrameParser(datagram=True, signatures=again, link="L").parse(signed_heartbeat(1, T + 1)) == []
+
+
+def test_record_with_require_signing_records_the_signed_fake_sitl_and_keeps_its_timestamps(tmp_path):
+    out = tmp_path / "logs" / "run.mcap"
+    done = cli("record", "--duration", "3", "--vehicles", "2", "--speedup", "5", "--out", str(out),
+               "--signing-key", "correct horse battery staple", "--require-signing")
+    assert done.returncode == 0, done.stderr
+    assert "uav1, uav2; 0 bad frames" in done.stderr
+    state = json.loads((out.parent / "signing-state.json").read_text())
+    assert {s[2] for s in state["streams"]} == {1, 2} and state["newest"] > T // 100  # signed by the wall clock
