@@ -22,6 +22,7 @@ class Bridge:
     """Links + Ingest + Guidance, as a live bridge wires them; `pump` reads and feeds."""
 
     def __init__(self, port: int, key: bytes | None = None):
+        self.address = ("127.0.0.1", port)
         self.links = LinkSet([open_link(f"udpin:127.0.0.1:{port}")])
         self.ingest = Ingest()
         self.sent = []
@@ -220,8 +221,7 @@ def test_a_junk_datagram_naming_a_robot_does_not_redirect_its_commands():
     with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle), \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
         attacker.bind(("127.0.0.1", 0))
-        port = bridge.links.links[next(iter(bridge.links.links))].local_port
-        attacker.sendto(bytes.fromhex("fd000000000300000000"), ("127.0.0.1", port))  # header of "sysid 3", no CRC
+        attacker.sendto(bytes.fromhex("fd000000000300000000"), bridge.address)  # header of "sysid 3", no CRC
         bridge.pump_until(lambda: bridge.ingest.stats.parse.truncated + bridge.ingest.stats.parse.garbage_bytes > 0, 2)
         bridge.guidance.start(3, "hold")
         got = [m for m in received(vehicle, 0.2) if m.get_type() == "COMMAND_LONG"]
@@ -242,7 +242,7 @@ def test_a_command_for_a_system_never_validly_heard_on_its_link_is_unsent_with_a
         link = next(iter(bridge.links.links.values()))
         link.peers.pop(7)  # as if its address had never been learned from a valid frame
         result = bridge.guidance.command(7, "hold", pump=bridge.pump)
-        assert received(vehicle, 0.2) == [] or all(m.get_type() != "COMMAND_LONG" for m in received(vehicle, 0.1))
+        assert all(m.get_type() != "COMMAND_LONG" for m in received(vehicle, 0.2))
     assert result.outcome == "unsent" and "never heard" in result.reason and "7" in result.reason
     assert "never heard" in str(result)
 
@@ -250,18 +250,21 @@ def test_a_command_for_a_system_never_validly_heard_on_its_link_is_unsent_with_a
 HOLD_MODE, RTL_MODE = 0x03040000, 0x05040000  # PX4 custom_mode: AUTO.LOITER, AUTO.RTL
 
 
+def accepted_ack(vehicle: SimVehicle, command: int = mav.MAV_CMD_DO_SET_MODE) -> bytes:
+    return vehicle.pack(mav.MAVLink_command_ack_message(command, mav.MAV_RESULT_ACCEPTED,
+                                                        target_system=250, target_component=190))
+
+
 def test_a_late_ack_of_a_superseded_hold_does_not_confirm_the_rtl():
     px4 = SimVehicle(7)
-    ack = px4.pack(mav.MAVLink_command_ack_message(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_ACCEPTED,
-                                                   target_system=250, target_component=190))
+    ack = accepted_ack(px4)
     with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
-        port = next(iter(bridge.links.links.values())).local_port
         hold = bridge.guidance.start(7, "hold")
         rtl = bridge.guidance.start(7, "rtl")
-        vehicle.sendto(ack, ("127.0.0.1", port))  # the hold's ACK, late: the vehicle is in hold
+        vehicle.sendto(ack, bridge.address)  # the hold's ACK, late: the vehicle is in hold
         t0 = time.monotonic()
         while not rtl.done.is_set() and time.monotonic() - t0 < 10:
-            vehicle.sendto(px4.heartbeat(custom_mode=HOLD_MODE), ("127.0.0.1", port))
+            vehicle.sendto(px4.heartbeat(custom_mode=HOLD_MODE), bridge.address)
             bridge.pump(0.05)
             bridge.guidance.poll()
     assert hold.result.outcome == "superseded"
@@ -271,14 +274,12 @@ def test_a_late_ack_of_a_superseded_hold_does_not_confirm_the_rtl():
 
 def test_a_mode_command_is_accepted_once_the_heartbeat_shows_the_mode():
     px4 = SimVehicle(7)
-    ack = px4.pack(mav.MAVLink_command_ack_message(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_ACCEPTED,
-                                                   target_system=250, target_component=190))
+    ack = accepted_ack(px4)
     with mute_vehicle(px4, px4.heartbeat()) as (bridge, vehicle):
-        port = next(iter(bridge.links.links.values())).local_port
         rtl = bridge.guidance.start(7, "rtl")
-        vehicle.sendto(ack, ("127.0.0.1", port))
+        vehicle.sendto(ack, bridge.address)
         bridge.pump_until(lambda: bridge.ingest.stats.frames >= 2, 2)
         assert not rtl.done.is_set()  # ACK alone: not yet
-        vehicle.sendto(px4.heartbeat(custom_mode=RTL_MODE), ("127.0.0.1", port))
+        vehicle.sendto(px4.heartbeat(custom_mode=RTL_MODE), bridge.address)
         assert bridge.pump_until(rtl.done.is_set, 2)
     assert rtl.result.outcome == "accepted"
