@@ -9,24 +9,32 @@ Connection strings are pymavlink `mavutil` URLs, so what works with MAVProxy wor
     DEVICE[,BAUD] or DEVICE:BAUD   serial port (default 57600 baud), e.g. /dev/ttyUSB0,921600
     PATH.tlog / PATH.mcap          a recording, read through bridge.tlog / bridge.mcap_log
 
-A UDP link remembers which address each system id last spoke from, so a command for robot 3 on a
-port that carries the whole team (14550) goes to robot 3, not to whoever spoke last; without a system
-id it goes to the last peer, as mavutil does. A chunk is one datagram (UDP) or one read (stream).
+A `udpin` link sends to the address each system id last sent a *valid* frame from (CRC checked,
+and signed where signing is required): the link cannot judge frames, so it learns an address only
+when told (`learn`, called by `guidance.Sender.heard` for each frame the ingest passed on). A chunk
+carries its datagram's `peer` address for that. A command for robot 3 on a port that carries the
+whole team (14550) goes to robot 3; a system never validly heard on the link is refused
+(`unreachable` says why), never sent to whoever spoke last. Without a system id a send goes to the
+last valid peer, as mavutil does. `udpout` always sends to its configured address. A chunk is one
+datagram (UDP) or one read (stream).
 
 Failures are `LinkError`s with a one-line message (bad string, port in use, refused connection,
 missing file); a link that drops while running is counted and, for TCP, retried.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import select
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 from bridge.frames import RawChunk
+from bridge.mcap_log import ChunkRefused
 
 log = logging.getLogger(__name__)
 
@@ -45,15 +53,6 @@ def _host_port(rest: str, url: str) -> tuple[str, int]:
     if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
         raise LinkError(f"bad connection string {url!r}: expected HOST:PORT after the scheme")
     return host or "0.0.0.0", int(port)
-
-
-def _sysid_of(data: bytes) -> int | None:
-    """System id in the header of the first frame of a datagram."""
-    if len(data) >= 6 and data[0] == 0xFD:
-        return data[5]
-    if len(data) >= 4 and data[0] == 0xFE:
-        return data[3]
-    return None
 
 
 class Link:
@@ -80,6 +79,13 @@ class Link:
         """Send bytes; True if they left. `sysid` picks the peer on a shared UDP port."""
         raise NotImplementedError
 
+    def learn(self, sysid: int, peer: tuple[str, int] | None) -> None:
+        """A valid frame from `sysid` arrived from `peer` (only UDP links use it)."""
+
+    def unreachable(self, sysid: int | None) -> str | None:
+        """Why a send to `sysid` cannot go out now, or None if it can."""
+        return None
+
     def close(self) -> None:
         pass
 
@@ -99,10 +105,10 @@ class Link:
         self.bytes_out += len(data)
         return True
 
-    def _chunk(self, data: bytes) -> RawChunk:
+    def _chunk(self, data: bytes, peer: tuple[str, int] | None = None) -> RawChunk:
         self.chunks_in += 1
         self.bytes_in += len(data)
-        return RawChunk(self.name, time.time_ns(), data)
+        return RawChunk(self.name, time.time_ns(), data, peer=peer)
 
     def _wait(self, timeout: float) -> bool:
         fd = self.fileno()
@@ -123,8 +129,8 @@ class UdpLink(Link):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         # room for bursts (a hundred vehicles, a busy process): the kernel caps it at rmem_max
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
-        self.peers: dict[int, tuple[str, int]] = {}  # sysid -> address it last sent from
-        self.last_peer: tuple[str, int] | None = None
+        self.peers: dict[int, tuple[str, int]] = {}  # sysid -> address of its last valid frame
+        self.last_peer: tuple[str, int] | None = None  # udpin: of the last valid frame; udpout: fixed
         try:
             if listen:
                 self.sock.bind((host, port))
@@ -155,15 +161,29 @@ class UdpLink(Link):
             except OSError:  # e.g. ICMP port unreachable reported on the next read
                 self.drops += 1
                 break
-            self.last_peer = addr
-            sysid = _sysid_of(data)
-            if sysid is not None:
-                self.peers[sysid] = addr
-            out.append(self._chunk(data))
+            out.append(self._chunk(data, addr))
         return out
 
+    def learn(self, sysid: int, peer: tuple[str, int] | None) -> None:
+        if peer is not None and self.listen:
+            self.peers[sysid] = self.last_peer = peer
+
+    def unreachable(self, sysid: int | None) -> str | None:
+        if not self.listen:
+            return None
+        if sysid is None:
+            return None if self.last_peer else f"no valid frame heard on {self.name} yet"
+        if sysid not in self.peers:
+            return f"system {sysid} never heard (validly) on {self.name}: not sending to another peer"
+        return None
+
+    def _address(self, sysid: int | None) -> tuple[str, int] | None:
+        if not self.listen:
+            return self.last_peer
+        return self.last_peer if sysid is None else self.peers.get(sysid)
+
     def send(self, data: bytes, sysid: int | None = None) -> bool:
-        addr = self.peers.get(sysid, self.last_peer) if sysid is not None else self.last_peer
+        addr = self._address(sysid)
         if addr is None:
             self.send_failures += 1
             return False
@@ -176,9 +196,19 @@ class UdpLink(Link):
 # ---------------------------------------------------------------- TCP
 
 class TcpLink(Link):
-    """tcp: connects out and reconnects after a drop; tcpin: serves one client at a time."""
+    """tcp: connects out and reconnects after a drop; tcpin: serves one client at a time.
+
+    Nothing here blocks the read loop that serves every link: a (re)connection is a non-blocking
+    connect whose completion `read` checks (given up after `connect_timeout_s`, retried every
+    `reconnect_s`), and `send` queues what the socket does not take at once (up to `max_queue`
+    bytes; a frame that does not fit is refused whole) for `flush`, which the read loop calls when
+    the socket is writable. Sends and flushes hold one lock, so frames from several threads never
+    interleave on the stream. Only opening a `tcp:` link waits, up to `connect_timeout_s`, so that a
+    refused or unreachable peer is an error at start."""
 
     reconnect_s = 1.0  # pause between reconnection attempts
+    connect_timeout_s = 2.0
+    max_queue = 1 << 18  # bytes waiting to be written
 
     def __init__(self, name: str, host: str, port: int, listen: bool):
         super().__init__(name)
@@ -186,6 +216,10 @@ class TcpLink(Link):
         self.listen = listen
         self.sock: socket.socket | None = None
         self.server: socket.socket | None = None
+        self.connect_attempts = 0
+        self._connecting_since: float | None = None  # a connect() in flight since (monotonic)
+        self._out = bytearray()
+        self._lock = threading.Lock()
         self._next_try = 0.0
         if listen:
             self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -197,25 +231,58 @@ class TcpLink(Link):
                 self.server.close()
                 raise LinkError(f"cannot open {name}: {e.strerror or e}") from None
             self.server.setblocking(False)
-        elif not self._connect():
+            return
+        try:  # resolved once: a name lookup in the read loop could block it
+            self._family, _, _, _, self._sockaddr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+        except OSError as e:
+            raise LinkError(f"cannot open {name}: {e.strerror or e}") from None
+        self._start_connect()
+        deadline = time.monotonic() + self.connect_timeout_s
+        while self._connecting_since is not None and time.monotonic() < deadline:
+            self._poll_connect(deadline - time.monotonic())
+        if not self.connected:
+            self.close()
             raise LinkError(f"cannot open {name}: connection refused or unreachable")
 
-    def _connect(self) -> bool:
+    @property
+    def connected(self) -> bool:
+        return self.sock is not None and self._connecting_since is None
+
+    def _start_connect(self) -> None:
+        self.connect_attempts += 1
+        self._next_try = time.monotonic() + self.reconnect_s
+        sock = socket.socket(self._family, socket.SOCK_STREAM)
+        sock.setblocking(False)
+        err = sock.connect_ex(self._sockaddr)
+        if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EAGAIN):
+            sock.close()
+            return
+        with self._lock:
+            self.sock, self._connecting_since = sock, time.monotonic()
+
+    def _poll_connect(self, timeout: float) -> None:
+        """Complete, fail or give up a connection in flight (waits at most `timeout`)."""
         try:
-            self.sock = socket.create_connection(self.addr, timeout=2.0)
-        except OSError:
-            self.sock = None
-            return False
-        self.sock.setblocking(False)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return True
+            writable = select.select([], [self.sock], [], max(0.0, timeout))[1]
+        except (OSError, ValueError):
+            writable = []
+        err = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) if writable else 0
+        if writable and not err:
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._connecting_since = None
+            if self.connect_attempts > 1:
+                log.info("%s: reconnected", self.name)
+        elif err or time.monotonic() - self._connecting_since > self.connect_timeout_s:
+            with self._lock:
+                self.sock.close()
+                self.sock = self._connecting_since = None
 
     def fileno(self) -> int | None:
-        if self.sock is not None:
+        if self.connected:
             return self.sock.fileno()
-        if self.server is not None:
+        if self.server is not None and self.sock is None:
             return self.server.fileno()
-        return -1  # waiting to reconnect: nothing to wait on
+        return -1  # connecting or waiting to reconnect: read() checks without waiting
 
     def read(self, timeout: float = 0.0) -> list[RawChunk]:
         if self.sock is None:
@@ -223,19 +290,25 @@ class TcpLink(Link):
                 if not self._wait(timeout):
                     return []
                 try:
-                    self.sock, _ = self.server.accept()
-                    self.sock.setblocking(False)
+                    sock, _ = self.server.accept()
                 except OSError:
                     return []
+                sock.setblocking(False)
+                with self._lock:
+                    self.sock = sock
             else:
-                if time.monotonic() < self._next_try:
-                    time.sleep(min(timeout, max(0.0, self._next_try - time.monotonic())))
+                wait = self._next_try - time.monotonic()
+                if wait > 0:  # a LinkSet reads with timeout 0: it never sleeps here
+                    time.sleep(min(timeout, wait))
                     return []
-                self._next_try = time.monotonic() + self.reconnect_s
-                if not self._connect():
-                    return []
-                log.info("%s: reconnected", self.name)
-        if not self._wait(timeout):
+                self._start_connect()
+                return []
+        if self._connecting_since is not None:
+            self._poll_connect(timeout)
+            return []
+        if self._out:
+            self.flush()
+        if not self._wait(timeout) or self.sock is None:
             return []
         try:
             data = self.sock.recv(_READ_SIZE)
@@ -251,25 +324,58 @@ class TcpLink(Link):
     def _drop(self) -> None:
         self.drops += 1
         log.warning("%s: connection closed by the other end", self.name)
-        if self.sock is not None:
-            self.sock.close()
-        self.sock = None
+        with self._lock:
+            if self.sock is not None:
+                self.sock.close()
+            self.sock = self._connecting_since = None
+            self._out.clear()  # a frame cut by the drop must not open the next connection
         self._next_try = time.monotonic() + self.reconnect_s
 
+    def unreachable(self, sysid: int | None) -> str | None:
+        return None if self.connected else f"{self.name} is not connected"
+
+    @property
+    def pending_out(self) -> bool:
+        return bool(self._out) and self.connected
+
     def send(self, data: bytes, sysid: int | None = None) -> bool:
-        if self.sock is None:
-            self.send_failures += 1
-            return False
-        if self._transmit(self.sock.sendall, data):
-            return True
-        self._drop()
-        return False
+        with self._lock:
+            if not self.connected or len(self._out) + len(data) > self.max_queue:
+                self.send_failures += 1
+                return False
+            self._out += data
+            ok = self._write()
+        if not ok:
+            self._drop()
+        return ok
+
+    def flush(self) -> None:
+        """Write what the socket takes of the queue, without waiting."""
+        with self._lock:
+            ok = self.connected and self._write()
+        if not ok and self.sock is not None:
+            self._drop()
+
+    def _write(self) -> bool:
+        """Write the queue until the socket would block (call with the lock); False if it broke."""
+        while self._out:
+            try:
+                n = self.sock.send(self._out)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError:
+                self.send_failures += 1
+                return False
+            self.bytes_out += n
+            del self._out[:n]
+        return True
 
     def close(self) -> None:
-        for s in (self.sock, self.server):
-            if s is not None:
-                s.close()
-        self.sock = self.server = None
+        with self._lock:
+            for s in (self.sock, self.server):
+                if s is not None:
+                    s.close()
+            self.sock = self.server = self._connecting_since = None
 
 
 # ---------------------------------------------------------------- serial
@@ -345,12 +451,15 @@ class FileLink(Link):
         except (ValueError, OSError) as e:
             raise LinkError(f"cannot open {name}: {str(e).splitlines()[0]}") from None
         self._chunks: Iterator[RawChunk] | None = chunks
+        self._refused: str | None = None  # a hostile chunk stopped the file: an error, not an end
 
     @property
     def exhausted(self) -> bool:
-        return self._chunks is None
+        return self._chunks is None and self._refused is None
 
     def read(self, timeout: float = 0.0) -> list[RawChunk]:
+        if self._refused is not None:
+            raise LinkError(f"cannot read {self.name}: {self._refused}")
         out, self._first = self._first, []
         if self._chunks is None:
             time.sleep(timeout)
@@ -360,6 +469,9 @@ class FileLink(Link):
                 out.append(next(self._chunks))
         except StopIteration:
             self._chunks = None
+        except ChunkRefused as e:  # what was read is kept; the next read reports it
+            self._chunks = None
+            self._refused = str(e)
         except Exception as e:  # a malformed file: what was read is kept, the rest is reported
             self._chunks = None
             self.drops += 1
@@ -425,10 +537,13 @@ class LinkSet:
             else:
                 out.extend(lk.read(0.0))  # a dropped TCP client: let it try to reconnect
         if waiting:
+            flushing = [fd for fd, lk in waiting.items() if getattr(lk, "pending_out", False)]
             try:
-                ready, _, _ = select.select(list(waiting), [], [], 0.0 if out else timeout)
+                ready, writable, _ = select.select(list(waiting), flushing, [], 0.0 if out else timeout)
             except (OSError, ValueError):
-                ready = []
+                ready, writable = [], []
+            for fd in writable:
+                waiting[fd].flush()
             for fd in ready:
                 out.extend(waiting[fd].read(0.0))
         elif not out and timeout:
@@ -438,6 +553,17 @@ class LinkSet:
     def send(self, link_name: str, data: bytes, sysid: int | None = None) -> bool:
         link = self.links.get(link_name)
         return link.send(data, sysid) if link is not None else False
+
+    def learn(self, link_name: str, sysid: int, peer: tuple[str, int] | None) -> None:
+        """A valid frame from `sysid` came in on `link_name` from `peer` (see the module docstring)."""
+        link = self.links.get(link_name)
+        if link is not None:
+            link.learn(sysid, peer)
+
+    def unreachable(self, link_name: str, sysid: int | None) -> str | None:
+        """Why a send to `sysid` on `link_name` cannot go out now, or None if it can."""
+        link = self.links.get(link_name)
+        return f"no link {link_name!r}" if link is None else link.unreachable(sysid)
 
     @property
     def exhausted(self) -> bool:

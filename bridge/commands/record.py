@@ -7,7 +7,9 @@ ground station, it asks each robot that appears for its formation slot parameter
 the requests are in /mavlink/tx), so a replay of the file has the slots the live monitor had.
 
 Without --connect it starts the bundled fake SITL (`python -m sitl_fake.cli`) on free loopback ports
-and records its API streams. Ctrl-C (or SIGTERM, or the end of --duration) stops the recording and
+and records its API streams (signed with --signing-key, if given). With a signing key the last
+signing timestamp of each stream is kept in `signing-state.json` in the output's folder (loaded at
+start, saved every 5 s and at the end), so frames captured before a restart are replays after it. Ctrl-C (or SIGTERM, or the end of --duration) stops the recording and
 finishes the file; a recorder killed harder loses at most the last half second
 (`trust-monitor recover` rebuilds the file; replay and inspect read it as it is). At the end it
 prints what `trust-monitor inspect` says of the finished file.
@@ -27,11 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-from bridge.commands import UsageError, command, inspect
+from bridge.commands import UsageError, add_signing_arguments, command, inspect, signing_options
 from bridge.guidance import Guidance, Sender
 from bridge.ingest import Ingest, IngestConfig
 from bridge.links import Link, LinkError, LinkSet, open_link
 from bridge.mcap_log import Recorder, default_log_path
+from bridge.signing import STATE_FILE, keep_timestamps
 
 _STATUS_EVERY_S = 5.0
 _PORT_TRIES = 20
@@ -46,6 +49,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "device, a .tlog/.mcap file); repeat for several links. Default: the fake SITL")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="MCAP file to write (default: logs/run-<time>.mcap)")
+    add_signing_arguments(parser)
     sitl = parser.add_argument_group("bundled fake SITL (only without --connect)")
     sitl.add_argument("--vehicles", type=int, default=6, help="vehicles to simulate (default %(default)s)")
     sitl.add_argument("--speedup", type=float, default=1.0, help="simulation speed, x real time (default %(default)s)")
@@ -166,7 +170,7 @@ class SitlChild:
 
 
 def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int,
-                    extra_args: tuple[str, ...] = ()) -> SitlChild:
+                    extra_args: tuple[str, ...] = (), signing_key: str | None = None) -> SitlChild:
     """Start the fake SITL, sending vehicle i's API stream to api_port + i; it dies with us
     (Linux: PR_SET_PDEATHSIG), so a recorder killed hard leaves no simulator behind. `extra_args`
     (faults, a truth file...) are passed on; without a `--truth` in them none is written."""
@@ -174,6 +178,8 @@ def start_fake_sitl(vehicles: int, speedup: float, seed: int, api_port: int,
     cmd = [sys.executable, "-m", "sitl_fake.cli", "--vehicles", str(vehicles), "--speedup", str(speedup),
            "--seed", str(seed), "--host", "127.0.0.1", "--api-port", str(api_port), "--no-gcs-stream",
            "--bind-api", "0", "--bind-gcs", "0", *truth, "--log-level", "WARNING", *extra_args]
+    if signing_key:
+        cmd += ["--signing-key", signing_key]
     log = tempfile.TemporaryFile()
     return SitlChild(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=log, preexec_fn=_die_with_parent), log)
 
@@ -196,15 +202,16 @@ class RecordingSession:
     """What `record` and `live` share: the links (or the bundled fake SITL on free loopback ports), an
     Ingest, the Recorder, Guidance (which asks new robots for their slots and sends commands), and
     SIGINT/SIGTERM turned into a stop flag the loop checks. Use it as a context manager; `run` is the
-    live loop. `extra_sitl_args` go to the simulator's command line (e.g. faults)."""
+    live loop. `extra_sitl_args` go to the simulator's command line (e.g. faults). With a signing key
+    (in `config`, from `signing_options`) the simulator signs, the bridge checks and signs what it
+    sends, and the streams' last signing timestamps are kept in the output folder's state file."""
 
     def __init__(self, args: argparse.Namespace, out: Path, config: IngestConfig = IngestConfig(),
-                 extra_sitl_args: tuple[str, ...] = (), signing_key: bytes | None = None):
+                 extra_sitl_args: tuple[str, ...] = ()):
         self.args = args
         self.out = out
         self.config = config
         self.extra_sitl_args = extra_sitl_args
-        self.signing_key = signing_key
         self.stop = StopFlag()
         self.links = LinkSet()
         self.child: SitlChild | None = None
@@ -213,6 +220,7 @@ class RecordingSession:
         self.recorder: Recorder | None = None
         self.guidance: Guidance | None = None
         self._previous: dict = {}
+        self._timestamps = None  # the signing state file's context, while open
 
     def __enter__(self) -> "RecordingSession":
         # SIGINT and SIGTERM set a flag that the loop checks, rather than raising in the middle of a
@@ -230,19 +238,21 @@ class RecordingSession:
                 for link in opened:
                     self.links.add(link)
                 self.child = start_fake_sitl(self.args.vehicles, self.args.speedup, self.args.seed, base,
-                                             self.extra_sitl_args)
+                                             self.extra_sitl_args, getattr(self.args, "signing_key", None))
                 self.child.watch(self.stop)
             meta = {"links": " ".join(self.links.links), "command": " ".join(sys.argv),
                     "source": "fake SITL" if self.child else "connect"}
             self.out.parent.mkdir(parents=True, exist_ok=True)
+            self._timestamps = keep_timestamps(self.ingest.signatures, self.out.parent / STATE_FILE)
+            self._timestamps.__enter__()
             self.recorder = Recorder(self.out, metadata=meta)
         except BaseException:
             self._cleanup()
             raise
         # Guidance asks each new robot for its formation slot (FORM_SLOT_*): the request goes to
         # /mavlink/tx and the answer to /mavlink/rx, so a replay sees the slots the live run saw
-        self.guidance = Guidance(Sender(self.links, signing_key=self.signing_key, on_tx=self.recorder.write_raw),
-                                 self.ingest.robots)
+        self.guidance = Guidance(Sender(self.links, signing_key=self.config.signing_key,
+                                        on_tx=self.recorder.write_raw), self.ingest.robots)
         self.ingest.listeners += [self.recorder, self.guidance]
         return self
 
@@ -259,6 +269,9 @@ class RecordingSession:
     def _cleanup(self) -> None:
         if self.recorder is not None:
             self.recorder.close()
+        if self._timestamps is not None:
+            self._timestamps.__exit__(None, None, None)
+            self._timestamps = None
         self.stop.set("end")  # from here on the simulator's exit is ours, not news
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
@@ -269,22 +282,24 @@ class RecordingSession:
         self.links.close()
 
 
-def check_run_arguments(args: argparse.Namespace) -> None:
-    """The checks `record` and `live` share: a positive duration, a sane simulator, a new file."""
+def check_run_arguments(args: argparse.Namespace) -> dict:
+    """The checks `record` and `live` share: a positive duration, a sane simulator, a new file, the
+    signing arguments; returns the IngestConfig signing fields."""
     if args.duration is not None and not args.duration > 0:  # NaN is not
         raise UsageError("--duration must be positive")
     if not args.connect and (args.vehicles < 1 or not 0 < args.speedup < math.inf):
         raise UsageError("--vehicles must be at least 1 and --speedup positive")
     if args.out is not None and args.out.exists():
         raise UsageError(f"{args.out} exists; choose another --out")
+    return signing_options(args, live=True)
 
 
 @command
 def run(args: argparse.Namespace) -> int:
-    check_run_arguments(args)
+    signing = check_run_arguments(args)
     out = args.out or default_log_path()
     try:
-        with RecordingSession(args, out) as session:
+        with RecordingSession(args, out, IngestConfig(**signing)) as session:
             print(f"recording {', '.join(session.links.links)} to {out} (Ctrl-C to stop)", file=sys.stderr)
             summary, why = session.run(args.duration, status=_status)
             recorder = session.recorder
@@ -303,5 +318,5 @@ def run(args: argparse.Namespace) -> int:
     if session.sitl_failed or recorder.error is not None:
         return 1
     # what a replay of the finished file holds: proof that it reads back, and the per-robot summary
-    print(inspect.render(inspect.summarise(out, IngestConfig())))
+    print(inspect.render(inspect.summarise(out, IngestConfig(**{**signing, "signing_clock": False}))))
     return 0
