@@ -17,8 +17,9 @@ import sys
 import time
 from pathlib import Path
 
-from bridge.commands import UsageError, command
+from bridge.commands import UsageError, add_signing_arguments, command
 from bridge.commands.record import RecordingSession, check_run_arguments
+from bridge.ingest import IngestConfig
 from bridge.links import LinkError
 from bridge.mcap_log import default_log_path
 from sitl_fake.faults import FaultSpec
@@ -41,6 +42,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, metavar="M", help="a model file (default: the bundled model)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="MCAP file to write (default: logs/run-<time>.mcap)")
     parser.add_argument("--no-prompt", action="store_true", help="no operator input (the monitor only prints)")
+    add_signing_arguments(parser)
     sitl = parser.add_argument_group("bundled fake SITL (only without --connect)")
     sitl.add_argument("--vehicles", type=int, default=6, help="vehicles to simulate (default %(default)s)")
     sitl.add_argument("--speedup", type=float, default=1.0, help="simulation speed, x real time (default %(default)s)")
@@ -114,7 +116,7 @@ def _robot_cell(r: TrustRecord) -> str:
 
 @command
 def run(args: argparse.Namespace) -> int:
-    check_run_arguments(args)
+    signing = check_run_arguments(args)
     if args.connect and args.fault:
         raise UsageError("--fault is for the bundled fake SITL; it cannot be used with --connect")
     faults = () if args.connect else fault_args(args.fault, args.vehicles)
@@ -127,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     sitl_args = faults if args.connect else faults + ("--truth", str(out.with_suffix(".truth.jsonl")))
     console, summary = Console(), RunSummary()
     try:
-        with RecordingSession(args, out, extra_sitl_args=sitl_args) as session:
+        with RecordingSession(args, out, IngestConfig(**signing), extra_sitl_args=sitl_args) as session:
             monitor = TrustMonitor(model, session.ingest, [McapSink(session.recorder, session.ingest), summary,
                                                            console])
             session.ingest.listeners.append(monitor)

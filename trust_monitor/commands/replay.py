@@ -22,7 +22,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from bridge.commands import UsageError, command
+from bridge.commands import UsageError, add_signing_arguments, command, signing_options
 from bridge.ingest import Ingest, IngestConfig
 from bridge.mcap_log import Recorder
 from bridge.replay import open_log, replay
@@ -40,6 +40,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the re-scored recording (default: logs/<LOG name>.replay.mcap)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of tables")
+    add_signing_arguments(parser)
 
 
 class _Progress:
@@ -96,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{out} exists; use --force to overwrite it, or choose another --out")
     if args.log.exists() and out.exists() and out.resolve() == args.log.resolve():
         raise UsageError("--out must not be the log being replayed")
+    config = IngestConfig(**signing_options(args, live=False))
     open_log(args.log)  # a missing file, or one that is no log, is the first thing to say
     try:
         model = load_model(args.model)
@@ -103,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     out.parent.mkdir(parents=True, exist_ok=True)
-    summary, ingest, result = rescore(args.log, out, model, progress=sys.stderr.isatty() and not args.json)
+    summary, ingest, result = rescore(args.log, out, model, config, progress=sys.stderr.isatty() and not args.json)
     report = summary.to_json()
     if args.json:
         report.update(file=str(args.log), out=str(out), model=model.version, recorded_s=result.recorded_s,
