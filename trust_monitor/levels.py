@@ -37,8 +37,18 @@ def boundary_distance(trust: np.ndarray) -> np.ndarray:
     return np.abs(trust[..., None] - BOUNDARIES).min(axis=-1)
 
 
-def key_to_level(key: int) -> float:
-    """Terminal key 1..5 -> level value."""
-    if key not in range(1, 6):
-        raise ValueError(f"trust key must be 1..5, got {key!r}")
-    return float(LEVELS[key - 1])
+_KEYS = ("1", "2", "3", "4", "5")
+
+
+def key_to_level(key: int | str) -> float:
+    """Terminal key 1..5 -> level value. ``key`` is an int or the text the operator typed ("3", " 3\n").
+
+    Anything else (3.0, True, 0, 6, None, "", "3.0", "x") is refused with a one-line ValueError:
+    a float or a bool that happens to equal a key is a caller's mistake, not an answer.
+    """
+    if isinstance(key, str) and key.strip() in _KEYS:
+        return float(LEVELS[int(key.strip()) - 1])
+    if isinstance(key, (int, np.integer)) and not isinstance(key, (bool, np.bool_)) and 1 <= key <= 5:
+        return float(LEVELS[int(key) - 1])
+    shown = repr(key)
+    raise ValueError(f"trust key must be 1..5, got {shown if len(shown) <= 40 else shown[:37] + '...'}")
