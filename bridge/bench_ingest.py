@@ -1,4 +1,4 @@
-"""Benchmark of bridge ingest (decode + state + windows), and the simulated team it runs on.
+"""Benchmark of bridge ingest (decode + state + windows): CPU against a bare parse, and live latency.
 
     python -m bridge.bench_ingest [--vehicles 6] [--seconds 120] [--repeats 5] [--tlog FILE]
                                   [--live-vehicles 100] [--live-seconds 20] [--stagger-ms 0 7]
@@ -13,141 +13,34 @@ Prints, from one run:
 2. **100 vehicles at 10 Hz, live**: a child process sends the team's datagrams over UDP on 127.0.0.1
    at real-time pace to ten ports (the PX4 layout, vehicles above 9 share the last); this process reads
    them with a LinkSet and feeds an Ingest. Prints the CPU share of this process (CPU-seconds per
-   second, 1.0 = one core) and the latency from a frame's arrival (its receive stamp) to the window
-   it completes being available to listeners, p50/p99. Run twice: vehicles sampled at the same
+   second, 1.0 = one core) and the latency from the kernel's receive time of a frame (SO_TIMESTAMPNS
+   on the receiving sockets, Linux) to the window it completes being available to listeners,
+   p50/p99, and the part of it spent before `read` returned the datagram. Run twice: vehicles sampled at the same
    instants (a simulator's lockstep; the team's positions are interpolated once per instant), and
    with staggered sample instants (independent vehicles; every robot's instants are interpolated).
 
-`SimVehicle` encodes one vehicle's telemetry with pymavlink; `team_stream` flies a team in formation.
-Tests use them to build traffic with exactly the faults they need.
+The traffic is `bridge.synthetic.team_stream` (pymavlink-encoded, PX4-like stream rates).
 """
 from __future__ import annotations
 
 import argparse
 import logging
-import math
 import multiprocessing
 import os
 import socket
 import statistics
 import sys
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterable
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge.frames import RawChunk
-
-START_UNIX_S = 1_760_000_000.0
-HOME = (47.397742, 8.545594, 488.0)  # lat, lon deg; alt m MSL (PX4 SITL's default home)
-_M_PER_DEG_LAT = 111_132.954
-PX4_MISSION = 0x04040000  # custom_mode AUTO.MISSION
-
-
-# ---------------------------------------------------------------- the simulated team
-
-@dataclass
-class SimVehicle:
-    """Encodes one vehicle's telemetry (bytes on the wire). Times are the vehicle's time_boot_ms."""
-
-    sysid: int
-    boot_unix_s: float = START_UNIX_S  # Unix time at which time_boot_ms was 0
-    compid: int = 1
-    mav_type: int = mav.MAV_TYPE_QUADROTOR
-    autopilot: int = mav.MAV_AUTOPILOT_PX4
-    mavlink1: bool = False
-
-    def __post_init__(self) -> None:
-        self.mav = mav.MAVLink(None, self.sysid, self.compid)
-
-    def pack(self, msg) -> bytes:
-        data = msg.pack(self.mav, force_mavlink1=self.mavlink1)
-        self.mav.seq = (self.mav.seq + 1) % 256  # pymavlink counts only in send()
-        return data
-
-    def heartbeat(self, custom_mode: int = PX4_MISSION, armed: bool = True) -> bytes:
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-        return self.pack(self.mav.heartbeat_encode(self.mav_type, self.autopilot, base, custom_mode,
-                                                   mav.MAV_STATE_ACTIVE))
-
-    def system_time(self, t_ms: int) -> bytes:
-        return self.pack(self.mav.system_time_encode(int((self.boot_unix_s + t_ms / 1000) * 1e6), t_ms))
-
-    def position(self, t_ms: int, ned: tuple[float, float, float], vel: tuple[float, float, float],
-                 yaw: float) -> bytes:
-        """GLOBAL_POSITION_INT for a NED position about HOME."""
-        lat = HOME[0] + ned[0] / _M_PER_DEG_LAT
-        lon = HOME[1] + ned[1] / (_M_PER_DEG_LAT * math.cos(math.radians(HOME[0])))
-        return self.pack(self.mav.global_position_int_encode(
-            t_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((HOME[2] - ned[2]) * 1000)),
-            int(round(-ned[2] * 1000)), int(round(vel[0] * 100)), int(round(vel[1] * 100)),
-            int(round(vel[2] * 100)), int(round(math.degrees(yaw % (2 * math.pi)) * 100)) % 36000))
-
-    def attitude(self, t_ms: int, yaw: float) -> bytes:
-        return self.pack(self.mav.attitude_encode(t_ms, 0.02, -0.05, math.remainder(yaw, 2 * math.pi),
-                                                  0.0, 0.0, 0.0))
-
-    def status(self) -> list[bytes]:
-        """The 1 Hz status messages."""
-        m = self.mav
-        return [self.pack(m.sys_status_encode(0, 0, 0, 300, 15800, 1200, 80, 0, 0, 0, 0, 0, 0)),
-                self.pack(m.battery_status_encode(0, 1, 3, 2500, [3950] * 4 + [65535] * 6, 1200, -1, -1, 80)),
-                self.pack(m.extended_sys_state_encode(0, mav.MAV_LANDED_STATE_IN_AIR)),
-                self.pack(m.vfr_hud_encode(8.0, 8.0, 90, 55, HOME[2] + 50, 0.0))]
-
-    def home_position(self) -> bytes:
-        return self.pack(self.mav.home_position_encode(int(HOME[0] * 1e7), int(HOME[1] * 1e7),
-                                                       int(HOME[2] * 1000), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
-
-
-def formation_slot(i: int, vehicles: int, radius: float = 30.0) -> tuple[float, float, float]:
-    """NED slot of vehicle i about the team centroid: a ring."""
-    a = 2 * math.pi * i / vehicles
-    return radius * math.cos(a), radius * math.sin(a), 0.0
-
-
-def team_stream(vehicles: int = 6, seconds: float = 60.0, rate_hz: float = 10.0,
-                start_ns: int = int(START_UNIX_S * 1e9), links: int | None = None,
-                stagger_ms: int = 0) -> Iterator[RawChunk]:
-    """A team flying a 300 m circle at 8 m/s in a ring formation, as the bridge receives it.
-
-    Vehicle i (sysid i+1) booted 7.3·i s before the start; it sends GLOBAL_POSITION_INT and ATTITUDE
-    at `rate_hz`, HEARTBEAT, SYSTEM_TIME and status at 1 Hz, HOME_POSITION first. One datagram per
-    frame on link `udpin:127.0.0.1:{14540 + min(i, links - 1)}` (default: a link per vehicle).
-    All vehicles sample at the same instants (as one simulator steps them), unless `stagger_ms`
-    shifts vehicle i's samples by i·stagger_ms (modulo the sample period), as independent clocks do.
-    """
-    links = links or vehicles
-    sims = [SimVehicle(i + 1, boot_unix_s=START_UNIX_S - 7.3 * i) for i in range(vehicles)]
-    names = [f"udpin:127.0.0.1:{14540 + min(i, links - 1)}" for i in range(vehicles)]
-    period_ns = int(1e9 / rate_hz)
-    period_ms = max(1, int(1000 / rate_hz))
-    per_status = max(1, int(rate_hz))
-    radius, speed = 300.0, 8.0
-    for tick in range(int(seconds * rate_hz)):
-        t = tick / rate_hz
-        ang = speed * t / radius
-        centre = (radius * math.sin(ang), radius * (1 - math.cos(ang)), -50.0)
-        vel = (speed * math.cos(ang), speed * math.sin(ang), 0.0)
-        yaw = math.atan2(vel[1], vel[0])
-        for i, sim in enumerate(sims):
-            t_ms = int(round((START_UNIX_S + t - sim.boot_unix_s) * 1000)) + (i * stagger_ms) % period_ms
-            slot = formation_slot(i, vehicles)
-            frames = [sim.position(t_ms, tuple(c + s for c, s in zip(centre, slot)), vel, yaw),
-                      sim.attitude(t_ms, yaw)]
-            if tick == 0:
-                frames = [sim.heartbeat(), sim.home_position()] + frames
-            if tick % per_status == 0:
-                frames += [sim.heartbeat(), sim.system_time(t_ms)] + sim.status()
-            recv = start_ns + tick * period_ns + i * (period_ns // (vehicles + 1))
-            for k, data in enumerate(frames):
-                yield RawChunk(names[i], recv + k * 1000, data)
-
+from bridge.synthetic import START_NS, team_stream
 
 # ---------------------------------------------------------------- 1. ingest vs bare parse
 
-def bare_parse(chunks: list[RawChunk]) -> int:
+def bare_parse(chunks: Iterable[RawChunk]) -> int:
     parsers: dict[str, mav.MAVLink] = {}
     n = 0
     for c in chunks:
@@ -213,31 +106,37 @@ def _send_paced(chunks: list[tuple[int, int, bytes]], ports: list[int], ready, g
 
 
 class _Latency:
-    """Ingest listener: how long after its frame arrived each window was available."""
+    """Ingest listener: how long after the kernel received the frame that completed it each window was
+    available (`recv_ns` is the kernel's receive time), and how much of that the datagram spent
+    before `read` returned it (socket queue, wake-up, the other datagrams of the batch)."""
 
     def __init__(self) -> None:
-        self.current_recv_ns = 0
-        self.samples_ms: list[float] = []
+        self.recv_ns = 0  # of the chunk being fed
+        self.read_ns = 0  # when the read that returned it came back
+        self.window_ms: list[float] = []
+        self.queued_ms: list[float] = []
 
     def on_window(self, window) -> None:
-        self.samples_ms.append((time.time_ns() - self.current_recv_ns) / 1e6)
+        self.window_ms.append((time.time_ns() - self.recv_ns) / 1e6)
+        self.queued_ms.append((self.read_ns - self.recv_ns) / 1e6)
 
 
 def bench_live(vehicles: int, seconds: float, stagger_ms: int) -> None:
     from bridge.ingest import Ingest
-    from bridge.links import LinkSet, open_link
+    from bridge.links import LinkSet, UdpLink
 
     nports = min(vehicles, 10)
     links = LinkSet()
     while len(links.links) < nports:  # the kernel picks free ports; names must differ
-        probe = open_link("udpin:127.0.0.1:0")
+        probe = UdpLink("probe", "127.0.0.1", 0, True)
         port = probe.local_port
         probe.close()
-        links.add(open_link(f"udpin:127.0.0.1:{port}"))
+        links.add(UdpLink(f"udpin:127.0.0.1:{port}", "127.0.0.1", port, True, kernel_time=True))
+    if not all(lk.kernel_time for lk in links.links.values()):
+        raise ValueError("kernel receive times (SO_TIMESTAMPNS) are not available on this system")
     ports = [lk.local_port for lk in links.links.values()]
-    start = int(START_UNIX_S * 1e9)
     index = {f"udpin:127.0.0.1:{14540 + i}": i for i in range(nports)}
-    plan = [(c.recv_ns - start, index[c.link], c.data)
+    plan = [(c.recv_ns - START_NS, index[c.link], c.data)
             for c in team_stream(vehicles, seconds, links=nports, stagger_ms=stagger_ms)]
     ctx = multiprocessing.get_context("spawn")
     ready, go = ctx.Event(), ctx.Event()
@@ -252,10 +151,11 @@ def bench_live(vehicles: int, seconds: float, stagger_ms: int) -> None:
     frames = 0
     while sender.is_alive() or frames < len(plan):
         chunks = links.read(0.05)
+        lat.read_ns = time.time_ns()
         if not chunks and not sender.is_alive():
             break
         for c in chunks:
-            lat.current_recv_ns = c.recv_ns
+            lat.recv_ns = c.recv_ns
             ing.feed(c)
         frames += len(chunks)
         if not chunks:
@@ -269,10 +169,11 @@ def bench_live(vehicles: int, seconds: float, stagger_ms: int) -> None:
           f"datagrams ({len(plan) / seconds:.0f}/s), {len(ing.robots)} robots seen, {lost} datagrams not read")
     print(f"   bridge process CPU: {cpu:.2f} s in {wall:.2f} s wall = {cpu / wall:.1%} of one core "
           f"(target: fits one core)")
-    if lat.samples_ms:
-        q = statistics.quantiles(lat.samples_ms, n=100)
-        print(f"   frame arrival -> window available: p50 {q[49]:.2f} ms, p99 {q[98]:.2f} ms "
-              f"over {len(lat.samples_ms)} windows (target p99 < 20 ms)")
+    if len(lat.window_ms) > 1:
+        q, r = statistics.quantiles(lat.window_ms, n=100), statistics.quantiles(lat.queued_ms, n=100)
+        print(f"   kernel receive of the frame -> window available: p50 {q[49]:.2f} ms, p99 {q[98]:.2f} ms "
+              f"over {len(lat.window_ms)} windows (target p99 < 20 ms); of which before read() returned "
+              f"the datagram: p50 {r[49]:.2f} ms, p99 {r[98]:.2f} ms")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -295,11 +196,11 @@ def main(argv: list[str] | None = None) -> int:
           "figures are noisy on a shared machine)")
     try:
         bench_rate(args.vehicles, args.seconds, args.repeats, args.tlog)
-    except ValueError as e:  # a file that is not a tlog
+        for stagger in args.stagger_ms:
+            bench_live(args.live_vehicles, args.live_seconds, stagger)
+    except ValueError as e:  # a file that is not a tlog; no kernel receive times
         print(f"bench_ingest: {e}", file=sys.stderr)
         return 1
-    for stagger in args.stagger_ms:
-        bench_live(args.live_vehicles, args.live_seconds, stagger)
     return 0
 
 

@@ -22,6 +22,8 @@ import logging
 import os
 import select
 import socket
+import struct
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,6 +35,11 @@ log = logging.getLogger(__name__)
 _MAX_DATAGRAMS = 512  # per read call, so one busy link cannot starve the others
 _READ_SIZE = 65536
 _FILE_BATCH = 256
+# SO_TIMESTAMPNS (Linux; Python does not name it): the kernel's receive time of each datagram, as a
+# struct timespec in the ancillary data of recvmsg
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)
+_TIMESPEC = struct.Struct("@ll")
+_STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 class LinkError(Exception):
@@ -98,10 +105,10 @@ class Link:
         self.bytes_out += len(data)
         return True
 
-    def _chunk(self, data: bytes) -> RawChunk:
+    def _chunk(self, data: bytes, recv_ns: int | None = None) -> RawChunk:
         self.chunks_in += 1
         self.bytes_in += len(data)
-        return RawChunk(self.name, time.time_ns(), data)
+        return RawChunk(self.name, time.time_ns() if recv_ns is None else recv_ns, data)
 
     def _wait(self, timeout: float) -> bool:
         fd = self.fileno()
@@ -116,10 +123,16 @@ class Link:
 # ---------------------------------------------------------------- UDP
 
 class UdpLink(Link):
-    def __init__(self, name: str, host: str, port: int, listen: bool):
+    """`kernel_time=True` (Linux): a chunk's recv_ns is the kernel's receive time of the datagram
+    (SO_TIMESTAMPNS) instead of the moment `read` got it; benchmarks measure latency from there."""
+
+    def __init__(self, name: str, host: str, port: int, listen: bool, *, kernel_time: bool = False):
         super().__init__(name)
         self.listen = listen
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.kernel_time = kernel_time and _SO_TIMESTAMPNS is not None
+        if self.kernel_time:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         self.peers: dict[int, tuple[str, int]] = {}  # sysid -> address it last sent from
         self.last_peer: tuple[str, int] | None = None
         try:
@@ -146,7 +159,10 @@ class UdpLink(Link):
             return out
         for _ in range(_MAX_DATAGRAMS):
             try:
-                data, addr = self.sock.recvfrom(_READ_SIZE)
+                if self.kernel_time:
+                    data, ancillary, _, addr = self.sock.recvmsg(_READ_SIZE, _STAMP_SPACE)
+                else:
+                    data, addr = self.sock.recvfrom(_READ_SIZE)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. ICMP port unreachable reported on the next read
@@ -156,7 +172,7 @@ class UdpLink(Link):
             sysid = _sysid_of(data)
             if sysid is not None:
                 self.peers[sysid] = addr
-            out.append(self._chunk(data))
+            out.append(self._chunk(data, _kernel_ns(ancillary) if self.kernel_time else None))
         return out
 
     def send(self, data: bytes, sysid: int | None = None) -> bool:
@@ -168,6 +184,15 @@ class UdpLink(Link):
 
     def close(self) -> None:
         self.sock.close()
+
+
+def _kernel_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
+    """The SO_TIMESTAMPNS receive time in recvmsg's ancillary data, ns since the epoch (None: absent)."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return None
 
 
 # ---------------------------------------------------------------- TCP

@@ -18,13 +18,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from bridge.decode import IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIGNATURE_LEN
 from bridge.frames import RawChunk
 
 log = logging.getLogger(__name__)
 
-MAGIC_V1 = 0xFE
-MAGIC_V2 = 0xFD
-_SIGNED = 0x01  # MAVLink2 incompat flag: a 13-byte signature follows the CRC
 _TS = struct.Struct(">Q")
 _START = re.compile(b"[\xfd\xfe]")
 
@@ -49,7 +47,7 @@ def frame_length(buf: bytes | bytearray, i: int) -> int:
     if magic == MAGIC_V2:
         if i + 3 > n:
             return -1
-        return 12 + buf[i + 1] + (13 if buf[i + 2] & _SIGNED else 0)
+        return 12 + buf[i + 1] + (SIGNATURE_LEN if buf[i + 2] & IFLAG_SIGNED else 0)
     if magic == MAGIC_V1:
         if i + 2 > n:
             return -1

@@ -2,8 +2,10 @@
 
     python -m sitl_fake.bench [--quick]
 
-Everything is measured in this run, on this machine, with the streams really sent over UDP to a
-socket on 127.0.0.1 (bound, not read: the kernel drops what overflows, as for a slow receiver).
+Everything is measured in this run, on this machine, with the default configuration's two streams
+(every vehicle's GCS stream and its API stream, as `sitl-fake` sends them) really sent over UDP to
+two sockets on 127.0.0.1 (bound, not read: the kernel drops what overflows, as for a slow receiver);
+the API streams all go to one port (`api_ports=1`), which costs the same as ten ports.
 CPU share = process CPU time / wall time while the simulator runs (the bench's own thread only
 sleeps). The speed-up ladder asks for increasing speed-ups and reports what was achieved
 (simulated seconds per wall second); "max" runs the loop flat out. The packing baseline packs the
@@ -32,22 +34,25 @@ def _sink() -> socket.socket:
 
 
 def measure(vehicles: int, speedup: float, seconds: float, warmup: float = 1.0) -> dict:
-    """Run a team for `seconds` of wall time after `warmup`; returns achieved speed-up, CPU share, msg/s."""
-    with _sink() as sink:
-        cfg = SitlConfig(vehicles=vehicles, speedup=speedup, gcs_port=sink.getsockname()[1], api_port=None,
-                         bind_gcs=0, bind_api=0)
+    """Run a team for `seconds` of wall time after `warmup`, both streams on; returns achieved speed-up,
+    CPU share, messages (each packed once, sent on both streams) and datagrams per second."""
+    with _sink() as gcs, _sink() as api:
+        cfg = SitlConfig(vehicles=vehicles, speedup=speedup, gcs_port=gcs.getsockname()[1],
+                         api_port=api.getsockname()[1], api_ports=1, bind_gcs=0, bind_api=0)
         sitl = FakeSitl(cfg).start()
         try:
             time.sleep(warmup)
-            wall0, cpu0, sim0, sent0 = time.monotonic(), time.process_time(), sitl.sim_time, sitl.counters.messages_sent
+            before = sitl.counters  # a snapshot
+            wall0, cpu0, sim0 = time.monotonic(), time.process_time(), sitl.sim_time
             time.sleep(seconds)
             wall = time.monotonic() - wall0
             cpu = time.process_time() - cpu0
             sim = sitl.sim_time - sim0
-            sent = sitl.counters.messages_sent - sent0
+            after = sitl.counters
+            sent, dgrams = after.messages_sent - before.messages_sent, after.datagrams_sent - before.datagrams_sent
         finally:
             sitl.stop()
-    return {"speedup": sim / wall, "cpu": cpu / wall, "msg_per_s": sent / wall}
+    return {"speedup": sim / wall, "cpu": cpu / wall, "msg_per_s": sent / wall, "datagrams_per_s": dgrams / wall}
 
 
 def packing_cost(n: int = 20_000) -> tuple[float, float]:
@@ -85,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     window = 2.0 if args.quick else 5.0
     repeats = 1 if args.quick else 3
-    print(f"fake SITL benchmark; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start")
+    print(f"fake SITL benchmark; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start; "
+          "both streams (GCS and API) on, as by default")
 
     ours, theirs = packing_cost()
     print(f"packing: {ours:.2f} µs/msg with sitl_fake.framing, {theirs:.2f} µs/msg with pymavlink pack() "
@@ -93,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
 
     at_1x = _median_of([measure(6, 1.0, window) for _ in range(repeats)])
     print(f"6 vehicles at 1x: CPU {100 * at_1x['cpu']:.2f} % of a core (target < 5 %), "
-          f"{at_1x['msg_per_s']:.0f} msg/s, achieved {at_1x['speedup']:.2f}x  [median of {repeats} x {window:g} s]")
+          f"{at_1x['msg_per_s']:.0f} msg/s in {at_1x['datagrams_per_s']:.0f} datagrams/s, achieved {at_1x['speedup']:.2f}x  [median of {repeats} x {window:g} s]")
 
     for vehicles, ladder in ((6, (10, 50, 100, 200, math.inf)), (100, (1, 2, 5, 10, math.inf))):
         best = 0.0
@@ -102,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             best = max(best, r["speedup"])
             label = "max" if math.isinf(asked) else f"{asked:g}x"
             print(f"{vehicles} vehicles, asked {label:>4}: achieved {r['speedup']:7.1f}x, CPU {100 * r['cpu']:5.1f} %, "
-                  f"{r['msg_per_s']:8.0f} msg/s")
+                  f"{r['msg_per_s']:8.0f} msg/s, {r['datagrams_per_s']:7.0f} datagrams/s")
         print(f"{vehicles} vehicles: highest speed-up reached {best:.1f}x" + (" (target >= 50x)" if vehicles == 6 else ""))
     print(f"load average {os.getloadavg()[0]:.2f} at end (the machine is shared: figures are noisy)")
     return 0

@@ -10,7 +10,7 @@ import pytest
 from conftest import free_udp_port
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge.bench_ingest import SimVehicle
+from bridge.synthetic import SimVehicle
 from bridge.decode import FrameParser
 from bridge.guidance import Guidance, Sender, encode_action, parse_signing_key
 from bridge.ingest import Ingest

@@ -11,7 +11,7 @@ import pytest
 from conftest import free_udp_port
 from pymavlink import mavutil
 
-from bridge.bench_ingest import START_UNIX_S, SimVehicle, team_stream
+from bridge.synthetic import START_UNIX_S, SimVehicle, team_stream
 from bridge.frames import RawChunk
 from bridge.ingest import Ingest, IngestConfig
 from bridge.links import LinkSet, open_link

@@ -8,7 +8,7 @@ import threading
 import pytest
 from conftest import free_udp_port
 
-from bridge.bench_ingest import SimVehicle
+from bridge.synthetic import SimVehicle
 from bridge.ingest import Ingest
 from bridge.links import FileLink, LinkError, LinkSet, SerialLink, TcpLink, UdpLink, open_link
 from sitl_fake import FakeSitl, SitlConfig
@@ -153,7 +153,7 @@ def test_recording_as_a_source(tlog_dir):
 
 @pytest.mark.parametrize("suffix", [".tlog", ".mcap"])
 def test_closing_a_recording_read_in_part_closes_its_file(tmp_path, suffix):
-    from bridge.bench_ingest import team_stream
+    from bridge.synthetic import team_stream
     from bridge.mcap_log import Recorder
     from bridge.tlog import write_chunks
 

@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 
-from bridge.bench_logs import synthetic_team
+from bridge.synthetic import team_stream
 from bridge.commands.record import open_port_block, record_links
 from bridge.frames import RawChunk
 from bridge.guidance import Sender
@@ -138,7 +138,7 @@ def test_mcap_tlog_and_export_replay_to_the_same_windows(tlog_dir, tmp_path):
 
 
 def test_real_time_pace_follows_the_receive_times():
-    chunks = list(synthetic_team(vehicles=2, duration_s=2.0))
+    chunks = list(team_stream(2, 2.0, bundle=True))
     span_s = (chunks[-1].recv_ns - chunks[0].recv_ns) / 1e9
     fast = replay(chunks, Ingest(IngestConfig()))
     paced = replay(chunks, Ingest(IngestConfig()), speed=5.0)
@@ -148,7 +148,7 @@ def test_real_time_pace_follows_the_receive_times():
 
 
 def test_stop_ends_a_replay_early_and_tx_is_not_fed():
-    chunks = list(synthetic_team(vehicles=2, duration_s=20.0))
+    chunks = list(team_stream(2, 20.0))
     chunks.insert(5, RawChunk(chunks[5].link, chunks[5].recv_ns, b"\xfd\x00" * 8, tx=True))
     stop = threading.Event()
     fed = []

@@ -7,7 +7,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge.bench_ingest import HOME, SimVehicle
+from bridge.synthetic import HOME, SimVehicle
 from bridge.decode import FrameParser
 from bridge.state import UPDATES, RobotState, TeamFrame, is_vehicle, mode_name
 
