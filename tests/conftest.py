@@ -1,13 +1,37 @@
-"""Shared test helpers: free loopback ports and the ../shared data folder."""
+"""Shared test helpers: free loopback ports, a generated team log, and the ../shared data folder.
+
+Only the tests about real recordings (their counts, their damage) use ../shared/data/tlogs and skip
+without it; everything else runs on generated traffic. `TEST_SHARED_DIR=/nonexistent pytest` runs the
+suite as a fresh clone without the folder does.
+"""
 from __future__ import annotations
 
+import os
 import socket
 from pathlib import Path
 
 import pytest
 
+from bridge.frames import RawChunk
+from bridge.synthetic import team_stream
+from bridge.tlog import write_chunks
+
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+SHARED = Path(os.environ.get("TEST_SHARED_DIR") or REPO.parent / "shared")
+TEAM_VEHICLES, TEAM_SECONDS = 3, 30.0
+
+
+def team_chunks() -> list[RawChunk]:
+    """A generated 30 s, three-vehicle team (one datagram per frame, a link per vehicle)."""
+    return list(team_stream(TEAM_VEHICLES, TEAM_SECONDS))
+
+
+@pytest.fixture(scope="session")
+def team_tlog(tmp_path_factory) -> Path:
+    """team_chunks() as a tlog."""
+    path = tmp_path_factory.mktemp("team") / "team.tlog"
+    write_chunks(team_chunks(), path)
+    return path
 
 
 def free_udp_port() -> int:
@@ -21,5 +45,5 @@ def free_udp_port() -> int:
 def tlog_dir() -> Path:
     d = SHARED / "data" / "tlogs"
     if not d.is_dir():
-        pytest.skip(f"real telemetry logs not found: {d} (the ../shared folder is absent)")
+        pytest.skip(f"real telemetry logs not found: {d} (no ../shared folder, or TEST_SHARED_DIR points elsewhere)")
     return d

@@ -11,12 +11,12 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import team_chunks
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.frames import RawChunk
 from bridge.mcap_log import McapRawReader, Recorder
-from bridge.replay import open_log
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -29,12 +29,19 @@ def tm(*args, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO)
 
 
+TEAM = team_chunks()  # 3 vehicles, 30 s, one frame per datagram
+PER_ROBOT = {s: sum(c.data[5] == s for c in TEAM) for s in (1, 2, 3)}  # frames each robot sent
+
+
 @pytest.fixture
-def vtol_mcap(tlog_dir, tmp_path) -> Path:
-    """The real ArduPlane log as one of our MCAP recordings, plus one command the bridge 'sent'."""
-    path = tmp_path / "vtol.mcap"
+def team_mcap(tmp_path) -> Path:
+    """A generated team as one of our MCAP recordings, plus one command the bridge 'sent'; a chunk
+    every 0.5 s of recording, as `record` writes them live."""
+    path = tmp_path / "team.mcap"
     with Recorder(path) as rec:
-        for i, chunk in enumerate(open_log(tlog_dir / "arduplane_sitl_vtol.tlog")):
+        for i, chunk in enumerate(TEAM):
+            if i and chunk.recv_ns // 500_000_000 != TEAM[i - 1].recv_ns // 500_000_000:
+                rec.flush()
             rec.write_raw(chunk)
             if i == 1000:
                 rec.write_raw(RawChunk(chunk.link, chunk.recv_ns, SENT, tx=True))
@@ -59,60 +66,61 @@ def test_inspect_json_has_the_documented_shape(tlog_dir):
     assert all({"sysid", "compid", "type", "messages"} <= o.keys() for o in report["others"])
 
 
-def test_inspect_table_for_an_mcap_recording(vtol_mcap):
-    out = tm("inspect", vtol_mcap)
+def test_inspect_table_for_an_mcap_recording(team_mcap):
+    out = tm("inspect", team_mcap)
     assert out.returncode == 0, out.stderr
-    assert "FIXED_WING" in out.stdout and "mcap" in out.stdout
-    as_json = json.loads(tm("inspect", vtol_mcap, "--json").stdout)
-    assert as_json["sent_chunks"] == 1 and as_json["robots"][0]["windows"] > 150
-    assert as_json["robots"][0]["messages"] == 23_894
+    assert out.stdout.count("QUADROTOR") == 3 and "mcap" in out.stdout
+    as_json = json.loads(tm("inspect", team_mcap, "--json").stdout)
+    assert as_json["sent_chunks"] == 1 and as_json["bad_frames"] == 0
+    assert {r["sysid"]: r["messages"] for r in as_json["robots"]} == PER_ROBOT
+    assert all(15 <= r["windows"] <= 21 for r in as_json["robots"])  # 30 s, 10 s windows, 1 s hops
 
 
-def test_inspect_reads_a_file_cut_short_and_says_so(vtol_mcap, tmp_path):
-    data = vtol_mcap.read_bytes()
+def test_inspect_reads_a_file_cut_short_and_says_so(team_mcap, tmp_path):
+    data = team_mcap.read_bytes()
     short = tmp_path / "short.mcap"
     short.write_bytes(data[: len(data) * 2 // 3])
     out = tm("inspect", short, "--json")
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
-    assert report["cut_short"] and 0 < report["robots"][0]["messages"] < 23_894
+    assert report["cut_short"] and 0 < report["robots"][0]["messages"] < PER_ROBOT[1]
 
 
 # ---- export-tlog
 
 
-def test_export_tlog_is_read_by_mavlogdump(vtol_mcap, tmp_path):
+def test_export_tlog_is_read_by_mavlogdump(team_mcap, tmp_path):
     out_tlog = tmp_path / "out.tlog"
-    out = tm("export-tlog", vtol_mcap, out_tlog)
+    out = tm("export-tlog", team_mcap, out_tlog)
     assert out.returncode == 0, out.stderr
-    assert "23895 frames" in out.stderr  # 23,894 received + the one sent
+    assert f"{len(TEAM) + 1} frames" in out.stderr  # every frame received + the one sent
     dump = subprocess.run([sys.executable, BIN / "mavlogdump.py", "--types", "GLOBAL_POSITION_INT,HEARTBEAT", out_tlog],
                           capture_output=True, text=True, timeout=300)
     assert dump.returncode == 0, dump.stderr
     lines = dump.stdout.splitlines()
     gpi = [ln for ln in lines if "GLOBAL_POSITION_INT" in ln]
-    expected = sum(1 for c in McapRawReader(vtol_mcap) if not c.tx and c.data[5] == 33)  # msgid 33, MAVLink1
-    assert len(gpi) == expected > 800
+    expected = sum(1 for c in McapRawReader(team_mcap) if not c.tx and c.data[7] == 33)  # msgid 33, MAVLink2
+    assert len(gpi) == expected == 3 * 300
     assert re.search(r"lat : -?\d+", gpi[0])  # decoded fields, not BAD_DATA
     assert sum("COMMAND_LONG" in ln for ln in subprocess.run(
         [sys.executable, BIN / "mavlogdump.py", "--types", "COMMAND_LONG", out_tlog],
         capture_output=True, text=True, timeout=300).stdout.splitlines()) == 1  # the frame sent
     rx_only = tmp_path / "rx.tlog"
-    assert tm("export-tlog", vtol_mcap, rx_only, "--rx-only").returncode == 0
+    assert tm("export-tlog", team_mcap, rx_only, "--rx-only").returncode == 0
     assert rx_only.stat().st_size == out_tlog.stat().st_size - (8 + len(SENT))
 
 
-def test_export_tlog_refuses_to_overwrite_and_reports_bad_input(vtol_mcap, tmp_path, tlog_dir):
+def test_export_tlog_refuses_to_overwrite_and_reports_bad_input(team_mcap, tmp_path, team_tlog):
     target = tmp_path / "x.tlog"
     target.write_bytes(b"keep me")
-    out = tm("export-tlog", vtol_mcap, target)
+    out = tm("export-tlog", team_mcap, target)
     assert out.returncode == 2 and "exists" in out.stderr and target.read_bytes() == b"keep me"
-    size = vtol_mcap.stat().st_size
+    size = team_mcap.stat().st_size
     for force in ((), ("--force",)):
-        out = tm("export-tlog", vtol_mcap, vtol_mcap, *force)
+        out = tm("export-tlog", team_mcap, team_mcap, *force)
         assert out.returncode == 2 and "must not be the input file" in out.stderr
-    assert vtol_mcap.stat().st_size == size
-    out = tm("export-tlog", tlog_dir / "arduplane_sitl_vtol.tlog", tmp_path / "y.tlog")
+    assert team_mcap.stat().st_size == size
+    out = tm("export-tlog", team_tlog, tmp_path / "y.tlog")
     assert out.returncode == 1 and out.stderr.strip().count("\n") == 0 and "not an MCAP file" in out.stderr
     assert not (tmp_path / "y.tlog").exists()
 
@@ -120,8 +128,8 @@ def test_export_tlog_refuses_to_overwrite_and_reports_bad_input(vtol_mcap, tmp_p
 # ---- recover
 
 
-def test_recover_command_rebuilds_a_cut_file(vtol_mcap, tmp_path):
-    data = vtol_mcap.read_bytes()
+def test_recover_command_rebuilds_a_cut_file(team_mcap, tmp_path):
+    data = team_mcap.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     out = tm("recover", cut)
@@ -133,7 +141,7 @@ def test_recover_command_rebuilds_a_cut_file(vtol_mcap, tmp_path):
     assert n == len(list(McapRawReader(cut))) > 0
     again = tm("recover", cut)
     assert again.returncode == 2 and "exists" in again.stderr
-    complete = tm("recover", vtol_mcap, tmp_path / "copy.mcap")
+    complete = tm("recover", team_mcap, tmp_path / "copy.mcap")
     assert complete.returncode == 0 and "was complete" in complete.stderr
 
 
@@ -173,11 +181,11 @@ def test_help(command):
 # ---- record
 
 
-def test_record_from_a_file_link_and_a_bad_duration(vtol_mcap, tmp_path):
+def test_record_from_a_file_link_and_a_bad_duration(team_mcap, tmp_path):
     out_path = tmp_path / "again.mcap"
-    out = tm("record", "--connect", vtol_mcap, "--out", out_path)
+    out = tm("record", "--connect", team_mcap, "--out", out_path)
     assert out.returncode == 0, out.stderr
-    assert [(c.data, c.tx) for c in McapRawReader(out_path)] == [(c.data, c.tx) for c in McapRawReader(vtol_mcap)]
+    assert [(c.data, c.tx) for c in McapRawReader(out_path)] == [(c.data, c.tx) for c in McapRawReader(team_mcap)]
     assert tm("record", "--duration", "-3").returncode == 2
     for bad in (("--duration", "nan"), ("--speedup", "nan"), ("--speedup", "inf")):
         out = tm("record", *bad)
@@ -186,8 +194,8 @@ def test_record_from_a_file_link_and_a_bad_duration(vtol_mcap, tmp_path):
 
 @pytest.mark.parametrize("option, value", [("--window", "nan"), ("--hop", "nan"), ("--window", "inf"),
                                            ("--hop", "0")])
-def test_inspect_refuses_a_window_that_is_no_length(vtol_mcap, option, value):
-    out = tm("inspect", vtol_mcap, option, value)
+def test_inspect_refuses_a_window_that_is_no_length(team_mcap, option, value):
+    out = tm("inspect", team_mcap, option, value)
     assert out.returncode == 2 and out.stderr.startswith("error:") and "Traceback" not in out.stderr
 
 

@@ -10,11 +10,11 @@ import pytest
 from conftest import free_udp_port
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge.synthetic import SimVehicle
 from bridge.decode import FrameParser
 from bridge.guidance import Guidance, Sender, encode_action, parse_signing_key
 from bridge.ingest import Ingest
 from bridge.links import LinkSet, open_link
+from bridge.synthetic import SimVehicle
 from sitl_fake import FakeSitl, SitlConfig
 
 

@@ -11,10 +11,10 @@ import pytest
 from conftest import free_udp_port
 from pymavlink import mavutil
 
-from bridge.synthetic import START_UNIX_S, SimVehicle, team_stream
 from bridge.frames import RawChunk
 from bridge.ingest import Ingest, IngestConfig
 from bridge.links import LinkSet, open_link
+from bridge.synthetic import START_UNIX_S, SimVehicle, team_stream
 from bridge.tlog import read_chunks
 from sitl_fake import FakeSitl, SitlConfig
 

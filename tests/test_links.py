@@ -6,11 +6,11 @@ import socket
 import threading
 
 import pytest
-from conftest import free_udp_port
+from conftest import free_udp_port, team_chunks
 
-from bridge.synthetic import SimVehicle
 from bridge.ingest import Ingest
 from bridge.links import FileLink, LinkError, LinkSet, SerialLink, TcpLink, UdpLink, open_link
+from bridge.synthetic import SimVehicle
 from sitl_fake import FakeSitl, SitlConfig
 
 
@@ -140,15 +140,15 @@ def test_a_file_that_is_not_what_its_name_says(tmp_path, suffix):
         open_link(str(bad))
 
 
-def test_recording_as_a_source(tlog_dir):
-    link = open_link(str(tlog_dir / "arduplane_sitl_vtol.tlog"))
+def test_recording_as_a_source(team_tlog):
+    link = open_link(str(team_tlog))
     assert isinstance(link, FileLink) and link.fileno() is None and not link.send(b"x")
     ing = Ingest()
     with LinkSet([link]) as links:
         while not links.exhausted:
             for c in links.read(0.0):
                 ing.feed(c)
-    assert ing.stats.frames == 23_894 and 1 in ing.robots
+    assert ing.stats.frames == len(team_chunks()) and sorted(ing.robots) == [1, 2, 3]
 
 
 @pytest.mark.parametrize("suffix", [".tlog", ".mcap"])

@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 import math
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bridge.synthetic import team_stream
 from bridge.commands.record import open_port_block, record_links
 from bridge.frames import RawChunk
 from bridge.guidance import Sender
@@ -17,6 +17,7 @@ from bridge.ingest import Ingest, IngestConfig
 from bridge.links import LinkSet
 from bridge.mcap_log import Recorder, read_chunks
 from bridge.replay import open_log, replay
+from bridge.synthetic import team_stream
 from bridge.tlog import write_chunks
 from sitl_fake import FakeSitl, SitlConfig
 
@@ -115,13 +116,14 @@ def test_real_logs_replay_and_the_corrupt_one_reports_its_bad_packets(tlog_dir):
     assert r2.rx_chunks == 52_103 and abs(r2.recorded_s - 316) < 1
 
 
-def test_mcap_tlog_and_export_replay_to_the_same_windows(tlog_dir, tmp_path):
-    src = tlog_dir / "arduplane_sitl_vtol.tlog"
-    mcap = tmp_path / "vtol.mcap"
+def assert_formats_replay_alike(src: Path, tmp_path: Path) -> None:
+    """A tlog, the MCAP recording of its chunks, and that recording exported back to a tlog replay
+    to the same windows and states."""
+    mcap = tmp_path / "rec.mcap"
     with Recorder(mcap) as rec:
         for chunk in open_log(src):
             rec.write_raw(chunk)
-    exported = tmp_path / "vtol_export.tlog"
+    exported = tmp_path / "rec_export.tlog"
     write_chunks(read_chunks(mcap), exported)
     runs = []
     for path in (src, mcap, exported):
@@ -135,6 +137,14 @@ def test_mcap_tlog_and_export_replay_to_the_same_windows(tlog_dir, tmp_path):
     # the export is the same frames under another link name (the file's path): same states
     assert_same_windows(runs[0].windows, runs[2].windows)
     assert [s.replace(str(exported), str(src)) for s in runs[2].states] == runs[0].states
+
+
+def test_mcap_tlog_and_export_replay_to_the_same_windows(team_tlog, tmp_path):
+    assert_formats_replay_alike(team_tlog, tmp_path)
+
+
+def test_a_real_log_its_mcap_and_export_replay_to_the_same_windows(tlog_dir, tmp_path):
+    assert_formats_replay_alike(tlog_dir / "arduplane_sitl_vtol.tlog", tmp_path)
 
 
 def test_real_time_pace_follows_the_receive_times():
@@ -165,9 +175,9 @@ def test_stop_ends_a_replay_early_and_tx_is_not_fed():
     assert result.wall_s < 15  # it did not sit out the remaining recorded time
 
 
-def test_open_log_tells_formats_apart_by_content(tmp_path, tlog_dir):
-    renamed = tmp_path / "dive.bin"
-    renamed.write_bytes((tlog_dir / "ardusub_corrupt_packets.tlog").read_bytes()[:5000])
+def test_open_log_tells_formats_apart_by_content(tmp_path, team_tlog):
+    renamed = tmp_path / "team.bin"
+    renamed.write_bytes(team_tlog.read_bytes()[:5000])
     assert type(open_log(renamed)).__name__ == "TlogReader"
     text = tmp_path / "notes.mcap"
     text.write_text("hello\n")

@@ -7,9 +7,9 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge.synthetic import HOME, SimVehicle
 from bridge.decode import FrameParser
 from bridge.state import UPDATES, RobotState, TeamFrame, is_vehicle, mode_name
+from bridge.synthetic import HOME, SimVehicle
 
 
 def apply(state: RobotState, frame: TeamFrame, *raws: bytes) -> int:
