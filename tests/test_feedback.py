@@ -96,6 +96,57 @@ WRITER = textwrap.dedent("""
 """)
 
 
+def test_the_connection_commits_durably(tmp_path):
+    """WAL with synchronous=FULL syncs the log at every commit (NORMAL or OFF would not: a power cut
+    could then take acknowledged records). synchronous is per connection, so ask the store's own."""
+    with FeedbackStore(tmp_path / "fb.sqlite") as store:
+        db = store._db  # noqa: SLF001 - the settings of exactly this connection are the property
+        assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        assert db.in_transaction is False  # autocommit: nothing is held back for a later commit
+
+
+PAUSED_WRITER = textwrap.dedent("""
+    import sys
+    from trust_monitor.feedback import FeedbackStore, Rating, WindowRef
+    store = FeedbackStore(sys.argv[1])
+    for i in range(int(sys.argv[2])):
+        w = WindowRef("live", 1, float(i), i + 1.0, {"avg_speed": float(i), "formation_error": 1.0,
+                                                     "heading_variance": 0.1})
+        print(store.append(Rating(w, 0.5, "writer", "v1")), flush=True)
+        sys.stdin.readline()  # stay right after the return until the reader has looked
+""")
+
+
+def test_an_acknowledged_record_is_in_the_file_for_another_process(tmp_path):
+    """Each append has committed when it returns: another process reading the file sees the record
+    while the writer is still paused just after the call."""
+    path, n = tmp_path / "fb.sqlite", 20
+    proc = subprocess.Popen([sys.executable, "-c", PAUSED_WRITER, str(path), str(n)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        for i in range(n):
+            rowid = int(proc.stdout.readline())
+            reader = subprocess.run([sys.executable, "-c", READER, str(path), str(rowid)], capture_output=True,
+                                    text=True, timeout=60)
+            assert reader.returncode == 0 and reader.stdout.split() == [str(rowid), repr(float(i))], reader.stderr
+            proc.stdin.write("\n")
+            proc.stdin.flush()
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+READER = textwrap.dedent("""
+    import json, sqlite3, sys
+    db = sqlite3.connect(f"file:{sys.argv[1]}?mode=ro", uri=True)
+    row = db.execute("SELECT id, p FROM feedback WHERE id = ?", (int(sys.argv[2]),)).fetchone()
+    print(row[0], json.loads(row[1])["features"]["avg_speed"]) if row else sys.exit("not in the file")
+""")
+
+
 def test_killed_writer_loses_no_acknowledged_record(tmp_path):
     path = tmp_path / "fb.sqlite"
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True)
