@@ -27,8 +27,16 @@ def scaled(x):
     return (x - LOW) / (HIGH - LOW)
 
 
+RANDOM_SEEDS = range(30)
+
+
+def random_picks(seed: int, n: int = 20) -> np.ndarray:
+    """What active learning must beat: n points drawn uniformly from the box."""
+    return np.random.default_rng(seed).uniform(LOW, HIGH, (n, 3))
+
+
 @pytest.mark.parametrize("strategy", ["paper", "kcenter"])
-def test_queries_inside_box_new_and_diverse(strategy, fitted):
+def test_queries_are_inside_the_box_and_new(strategy, fitted):
     psi, models = fitted
     q = propose_queries(models[strategy], psi, LOW, HIGH, 20, seed=1, strategy=strategy)
     assert q.shape == (20, 3)
@@ -41,15 +49,56 @@ def test_queries_inside_box_new_and_diverse(strategy, fitted):
                                                  strategy=strategy))
 
 
-def test_kcenter_covers_the_box_better_than_the_data(fitted):
-    psi, models = fitted
-    q = propose_queries(models["kcenter"], psi, LOW, HIGH, 20, seed=1)
+def smallest_gap(points, labelled):
+    """Box-scaled distance from the closest pair among points ∪ labelled that involves a point."""
+    p, d = scaled(points), scaled(labelled)
+    among = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    among[np.eye(len(p), dtype=bool)] = np.inf
+    return min(among.min(), np.linalg.norm(p[:, None] - d[None], axis=-1).min())
+
+
+def coverage_gap(points):
+    """Mean box-scaled distance from a random box point to the nearest of points."""
     probe = np.random.default_rng(9).uniform(LOW, HIGH, (2000, 3))
+    return np.linalg.norm(scaled(probe)[:, None] - scaled(points)[None], axis=-1).min(axis=1).mean()
 
-    def coverage_gap(points):  # mean distance from a random box point to the nearest point
-        return np.linalg.norm(scaled(probe)[:, None] - scaled(points)[None], axis=-1).min(axis=1).mean()
 
-    assert coverage_gap(np.vstack([psi, q])) < 0.8 * coverage_gap(psi)
+def test_kcenter_queries_are_more_diverse_and_cover_more_than_random_picks(fitted):
+    psi, models = fitted
+    m = models["kcenter"]
+    q = propose_queries(m, psi, LOW, HIGH, 20, seed=1)
+    rand = [random_picks(s) for s in RANDOM_SEEDS]
+    # diverse: no two queries (nor a query and a labelled point) as close as random picks come
+    assert smallest_gap(q, psi) > 2 * max(smallest_gap(r, psi) for r in rand)
+    # coverage: the box is closer to the labelled data + the queries than to the data + 20 random
+    # picks (k-center chooses among the most uncertain quarter only, so the margin is modest)
+    ours, theirs = coverage_gap(np.vstack([psi, q])), [coverage_gap(np.vstack([psi, r])) for r in rand]
+    assert ours < 0.95 * np.median(theirs) and sum(ours < t for t in theirs) >= 0.9 * len(theirs)
+    # and they are where the model is unsure: nearer a level boundary than random picks
+    near = [boundary_distance(m.predict(r)).mean() for r in rand]
+    assert boundary_distance(m.predict(q)).mean() < 0.7 * np.median(near)
+
+
+def paper_objective(m, points, labelled, lam=1.0):
+    """The paper's score of a batch picked in order: Σ |f(ψ) − nearest boundary| + λ·max cosine
+    similarity to the labelled data and the earlier picks (lower is better)."""
+    unit = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)  # noqa: E731
+    seen, total = unit(labelled), 0.0
+    for row, conf in zip(unit(points), boundary_distance(m.predict(points))):
+        total += conf + lam * (seen @ row).max()
+        seen = np.vstack([seen, row])
+    return total
+
+
+def test_paper_queries_beat_random_picks_on_the_papers_own_score(fitted):
+    psi, models = fitted
+    m = models["paper"]
+    q = propose_queries(m, psi, LOW, HIGH, 20, seed=1, strategy="paper")
+    rand = [paper_objective(m, random_picks(s), psi) for s in RANDOM_SEEDS]
+    # below every random batch, by more than the random batches spread between their best and median
+    assert paper_objective(m, q, psi) < min(rand) - (np.median(rand) - min(rand))
+    near = [boundary_distance(m.predict(random_picks(s))).mean() for s in RANDOM_SEEDS]
+    assert boundary_distance(m.predict(q)).mean() < 0.5 * np.median(near)
 
 
 def test_least_confidence_prefers_boundaries(fitted):

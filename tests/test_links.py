@@ -207,24 +207,38 @@ def test_linkset_reads_several_links_at_once():
 
 
 def test_read_from_another_thread_while_sending():
+    """One thread reads the link while another sends on it: both directions arrive whole."""
     port = free_udp_port()
-    with open_link(f"udpin:127.0.0.1:{port}") as link:
+    vehicle = SimVehicle(1)
+    with open_link(f"udpin:127.0.0.1:{port}") as link, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.settimeout(5.0)
+        peer.bind(("127.0.0.1", 0))
         stop = threading.Event()
         got = []
 
         def reader():
             while not stop.is_set():
-                got.extend(link.read(0.05))
+                got.extend(link.read(0.01))
 
         t = threading.Thread(target=reader)
         t.start()
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for _ in range(200):
-                s.sendto(SimVehicle(1).heartbeat(), ("127.0.0.1", port))
-            for _ in range(40):
-                if len(got) == 200:
+        try:
+            peer.sendto(vehicle.heartbeat(), ("127.0.0.1", port))  # the link learns its peer
+            for _ in range(100):
+                if got:
                     break
-                stop.wait(0.05)
-        stop.set()
-        t.join()
-        assert len(got) == 200
+                stop.wait(0.01)
+            sent = [b"command %03d" % k for k in range(200)]
+            for data in sent:  # the link sends while the reader thread reads it
+                assert link.send(data, sysid=1)
+                peer.sendto(vehicle.heartbeat(), ("127.0.0.1", port))
+            received = [peer.recv(100) for _ in sent]
+            for _ in range(100):
+                if len(got) == 201:
+                    break
+                stop.wait(0.02)
+        finally:
+            stop.set()
+            t.join()
+    assert received == sent
+    assert len(got) == 201 and all(c.data[0] == 0xFD for c in got)
