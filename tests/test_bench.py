@@ -50,17 +50,46 @@ def test_estimate_and_paired_comparison():
     assert better.p_t < 1e-6 and better.wins > 25 and better.difference.low > 0
 
 
+CELL = re.compile(r"(-?\d+\.\d) \[(-?\d+\.\d), (-?\d+\.\d)\]")  # mean [low, high], %
+
+
+def result_rows(text: str) -> dict[tuple[str, str, str], list[tuple[float, float, float]]]:
+    """(section, arm, setting) -> the row's (mean, low, high) cells, from results.md's tables."""
+    rows, section = {}, ""
+    for line in text.splitlines():
+        if line.startswith("## "):
+            section = line[3:].split(":")[0]
+        cols = [c.strip() for c in line.strip().strip("|").split("|")]
+        cells = [CELL.fullmatch(c) for c in cols[2:]]
+        if line.startswith("|") and len(cols) > 2 and cells and cells[0]:
+            rows[(section, cols[0], cols[1])] = [tuple(map(float, c.groups())) for c in cells if c]
+    return rows
+
+
 def test_quick_bench_writes_results_and_plots(tmp_path):
     out = tmp_path / "bench"
     assert main(["bench", "--quick", "--runs", "2", "--jobs", "2", "--test-size", "200", "--out", str(out)]) == 0
     text = (out / "results.md").read_text()
     for heading in ("## Experiment 1", "## Experiment 2", "## Experiment 3", "## Learning curves", "## Speed"):
         assert heading in text
-    assert "Runs per setting: 2" in text and "improved (default)" in text and "| 80 |" in text
-    # every accuracy cell is a percentage with its confidence interval
-    cells = re.findall(r"\| (\d+\.\d) \[(-?\d+\.\d), (\d+\.\d)\] \|", text)
+    assert "Runs per setting: 2" in text and "| 80 |" in text
+    rows = result_rows(text)
+    cells = [c for row in rows.values() for c in row]
     assert len(cells) > 50
-    assert all(0 <= float(m) <= 100 for m, _, _ in cells)
+    assert all(low <= mean <= high and 0 <= mean <= 100 for mean, low, high in cells)  # CIs hold their means
+    exp1 = {(arm, setting): row for (section, arm, setting), row in rows.items() if section == "Experiment 1"}
+    exp2 = {(arm, setting): row for (section, arm, setting), row in rows.items() if section == "Experiment 2"}
+    # the default beats the paper's formulation at equal labels: in every setting on the raw test, and
+    # on average by several points on both tests (2 runs of 200 items are noisy, so no single cell)
+    settings = ("40 random", "60 random", "40 random + 20 active")
+    raw_gain = [exp1[("improved (default)", s)][0][0] - exp1[("paper", s)][0][0] for s in settings]
+    box_gain = [exp1[("improved (default)", s)][2][0] - exp1[("paper", s)][2][0] for s in settings]
+    assert min(raw_gain) > 0 and np.mean(raw_gain) > 5 and np.mean(box_gain) > 3, (raw_gain, box_gain)
+    assert min(exp1[("paper", s)][m][0] for s in settings for m in (0, 2)) > 50  # five levels: chance is 20 %
+    for setting in ("60 ratings", "60 ratings + 40 pairs"):
+        for arm in ("paper", "improved (default)"):
+            level, _, pref, _ = exp2[(arm, setting)]
+            assert level[0] > 50 and pref[0] > 75  # a preference is right half the time by chance
     for png in ("exp1_active_learning.png", "exp2_heterogeneous.png", "learning_curves.png",
                 "fig5_raw_vs_generated.png"):
         image = matplotlib.image.imread(out / png)
