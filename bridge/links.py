@@ -28,6 +28,8 @@ import logging
 import os
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -42,6 +44,11 @@ _MAX_DATAGRAMS = 512  # per read call, so one busy link cannot starve the others
 _READ_SIZE = 65536
 _RCVBUF = 4 << 20
 _FILE_BATCH = 256
+# SO_TIMESTAMPNS (Linux; Python does not name it): the kernel's receive time of each datagram, as a
+# struct timespec in the ancillary data of recvmsg
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)
+_TIMESPEC = struct.Struct("@ll")
+_STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 class LinkError(Exception):
@@ -105,10 +112,10 @@ class Link:
         self.bytes_out += len(data)
         return True
 
-    def _chunk(self, data: bytes, peer: tuple[str, int] | None = None) -> RawChunk:
+    def _chunk(self, data: bytes, peer: tuple[str, int] | None = None, recv_ns: int | None = None) -> RawChunk:
         self.chunks_in += 1
         self.bytes_in += len(data)
-        return RawChunk(self.name, time.time_ns(), data, peer=peer)
+        return RawChunk(self.name, time.time_ns() if recv_ns is None else recv_ns, data, peer=peer)
 
     def _wait(self, timeout: float) -> bool:
         fd = self.fileno()
@@ -123,12 +130,18 @@ class Link:
 # ---------------------------------------------------------------- UDP
 
 class UdpLink(Link):
-    def __init__(self, name: str, host: str, port: int, listen: bool):
+    """`kernel_time=True` (Linux): a chunk's recv_ns is the kernel's receive time of the datagram
+    (SO_TIMESTAMPNS) instead of the moment `read` got it; benchmarks measure latency from there."""
+
+    def __init__(self, name: str, host: str, port: int, listen: bool, *, kernel_time: bool = False):
         super().__init__(name)
         self.listen = listen
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         # room for bursts (a hundred vehicles, a busy process): the kernel caps it at rmem_max
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
+        self.kernel_time = kernel_time and _SO_TIMESTAMPNS is not None
+        if self.kernel_time:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         self.peers: dict[int, tuple[str, int]] = {}  # sysid -> address of its last valid frame
         self.last_peer: tuple[str, int] | None = None  # udpin: of the last valid frame; udpout: fixed
         try:
@@ -155,13 +168,16 @@ class UdpLink(Link):
             return out
         for _ in range(_MAX_DATAGRAMS):
             try:
-                data, addr = self.sock.recvfrom(_READ_SIZE)
+                if self.kernel_time:
+                    data, ancillary, _, addr = self.sock.recvmsg(_READ_SIZE, _STAMP_SPACE)
+                else:
+                    data, addr = self.sock.recvfrom(_READ_SIZE)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. ICMP port unreachable reported on the next read
                 self.drops += 1
                 break
-            out.append(self._chunk(data, addr))
+            out.append(self._chunk(data, addr, _kernel_ns(ancillary) if self.kernel_time else None))
         return out
 
     def learn(self, sysid: int, peer: tuple[str, int] | None) -> None:
@@ -191,6 +207,15 @@ class UdpLink(Link):
 
     def close(self) -> None:
         self.sock.close()
+
+
+def _kernel_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
+    """The SO_TIMESTAMPNS receive time in recvmsg's ancillary data, ns since the epoch (None: absent)."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return None
 
 
 # ---------------------------------------------------------------- TCP

@@ -7,13 +7,13 @@ import threading
 import time
 
 import pytest
-from conftest import free_udp_port
+from conftest import free_udp_port, team_chunks
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge.bench_ingest import SimVehicle
 from bridge.decode import FrameParser
 from bridge.ingest import Ingest
 from bridge.links import FileLink, LinkError, LinkSet, SerialLink, TcpLink, UdpLink, open_link
+from bridge.synthetic import SimVehicle
 from sitl_fake import FakeSitl, SitlConfig
 
 
@@ -145,20 +145,20 @@ def test_a_file_that_is_not_what_its_name_says(tmp_path, suffix):
         open_link(str(bad))
 
 
-def test_recording_as_a_source(tlog_dir):
-    link = open_link(str(tlog_dir / "arduplane_sitl_vtol.tlog"))
+def test_recording_as_a_source(team_tlog):
+    link = open_link(str(team_tlog))
     assert isinstance(link, FileLink) and link.fileno() is None and not link.send(b"x")
     ing = Ingest()
     with LinkSet([link]) as links:
         while not links.exhausted:
             for c in links.read(0.0):
                 ing.feed(c)
-    assert ing.stats.frames == 23_894 and 1 in ing.robots
+    assert ing.stats.frames == len(team_chunks()) and sorted(ing.robots) == [1, 2, 3]
 
 
 @pytest.mark.parametrize("suffix", [".tlog", ".mcap"])
 def test_closing_a_recording_read_in_part_closes_its_file(tmp_path, suffix):
-    from bridge.bench_ingest import team_stream
+    from bridge.synthetic import team_stream
     from bridge.mcap_log import Recorder
     from bridge.tlog import write_chunks
 
@@ -214,27 +214,42 @@ def test_linkset_reads_several_links_at_once():
 
 
 def test_read_from_another_thread_while_sending():
+    """One thread reads the link while another sends on it: both directions arrive whole."""
     port = free_udp_port()
-    with open_link(f"udpin:127.0.0.1:{port}") as link:
+    vehicle = SimVehicle(1)
+    with open_link(f"udpin:127.0.0.1:{port}") as link, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.settimeout(5.0)
+        peer.bind(("127.0.0.1", 0))
         stop = threading.Event()
         got = []
 
         def reader():
             while not stop.is_set():
-                got.extend(link.read(0.05))
+                got.extend(link.read(0.01))
 
         t = threading.Thread(target=reader)
         t.start()
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for _ in range(200):
-                s.sendto(SimVehicle(1).heartbeat(), ("127.0.0.1", port))
-            for _ in range(40):
-                if len(got) == 200:
+        try:
+            peer.sendto(vehicle.heartbeat(), ("127.0.0.1", port))  # the link learns its peer
+            for _ in range(100):
+                if got:
                     break
-                stop.wait(0.05)
-        stop.set()
-        t.join()
-        assert len(got) == 200
+                stop.wait(0.01)
+            link.learn(1, got[0].peer)  # the ingest passed its frame: commands may go there
+            sent = [b"command %03d" % k for k in range(200)]
+            for data in sent:  # the link sends while the reader thread reads it
+                assert link.send(data, sysid=1)
+                peer.sendto(vehicle.heartbeat(), ("127.0.0.1", port))
+            received = [peer.recv(100) for _ in sent]
+            for _ in range(100):
+                if len(got) == 201:
+                    break
+                stop.wait(0.02)
+        finally:
+            stop.set()
+            t.join()
+    assert received == sent
+    assert len(got) == 201 and all(c.data[0] == 0xFD for c in got)
 
 
 def test_udpin_learns_addresses_only_when_told_a_frame_was_valid():

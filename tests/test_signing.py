@@ -9,7 +9,7 @@ import sys
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge.bench_ingest import SimVehicle
+from bridge.synthetic import SimVehicle
 from bridge.decode import FrameParser
 from bridge.frames import RawChunk
 from bridge.guidance import parse_signing_key
