@@ -40,7 +40,9 @@ three:
   is not averaged away; a 90° corner then adds about 0.02 to 0.07).
 
 Non-finite values come out only when a window has no data for a feature: no finite velocity
-(``avg_speed``), no finite position (``formation_error``), or no finite heading (``heading_variance``).
+(``avg_speed``), no finite position (``formation_error``; for a robot without a slot also when no robot
+with a slot has a position at any of its sample times: nothing to place it against), or no finite
+heading (``heading_variance``).
 The scorer treats a row with a non-finite value as ``no_data``.
 
 Cost: :func:`hop_features` computes the team reference once per shared team array (the windows of one
