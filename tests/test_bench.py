@@ -103,3 +103,61 @@ def test_failed_results_write_is_a_one_line_error(tmp_path, capsys, monkeypatch)
     assert main(["bench", "--quick", "--runs", "1", "--jobs", "1", "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err == f"bench: cannot write the results to {out}: No space left on device"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["nonsense"], "invalid choice: 'nonsense'"),
+    (["uncertainty", "--runs", "0"], "must be at least 1"),
+    (["uncertainty", "--curves"], "unrecognized arguments"),
+])
+def test_bad_benchmark_usage_is_a_one_line_error(args, message):
+    proc = subprocess.run([sys.executable, "-m", "trust_monitor.cli", "bench", *args],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_benchmark_table_dispatches_and_defaults_to_paper(monkeypatch):
+    from trust_monitor.bench import paper, uncertainty
+
+    ran = []
+    monkeypatch.setattr(paper, "run", lambda args: ran.append(("paper", args.quick)) or 0)
+    monkeypatch.setattr(uncertainty, "run", lambda args: ran.append(("uncertainty", args.quick)) or 0)
+    assert main(["bench", "--quick"]) == 0
+    assert main(["bench", "paper"]) == 0
+    assert main(["bench", "uncertainty", "--quick"]) == 0
+    assert ran == [("paper", True), ("paper", False), ("uncertainty", True)]
+
+
+def test_uncertainty_run_meets_the_band_targets():
+    """One run of the uncertainty benchmark: the band ranks errors and covers the noiseless trust."""
+    from trust_monitor.bench.uncertainty import RunSpec, error_ratio, run_one
+
+    out = run_one(RunSpec(participant=1, seed=0, test_size=800))
+    for n in (60, 150):
+        # the targets (ratio ≥ 2, coverage ≥ 80 %) are on the mean over runs (README); single runs vary,
+        # yet on windows like the rated ones the widest bands always hold clearly larger errors
+        assert out[(n, "live", "ratio band half-width h")] > 1.5, n
+        for held in ("live", "box"):
+            assert out[(n, held, "coverage")] >= 0.8, (n, held)
+        assert out[(n, "live", "width")] < out[(n, "box", "width")]  # wider where nothing was rated
+    error, score = np.array([0.1, 0.1, 0.1, 0.1, 0.5]), np.array([0, 1, 2, 3, 9])
+    assert error_ratio(error, score) == pytest.approx(5.0)  # top 20 %: 0.5; bottom 50 %: 0.1
+
+
+def test_quick_uncertainty_bench_writes_its_tables(tmp_path, capsys, monkeypatch):
+    from trust_monitor.bench import uncertainty
+
+    # the runs are stubbed (test_uncertainty_run_meets_the_band_targets runs one for real)
+    measures = [f"ratio {r}" for r in uncertainty.RANKINGS] + ["coverage", "width", "mae", "spread"]
+    fake = {(n, held, m): 0.5 for n in uncertainty.SIZES for held in uncertainty.HELD_OUT for m in measures}
+    monkeypatch.setattr(uncertainty, "run_one", lambda spec: fake)
+    monkeypatch.setattr(uncertainty, "timings", lambda repeats, seed: [("predict_band, 100 rows", 3e-4)])
+    out = tmp_path / "u"
+    assert main(["bench", "uncertainty", "--quick", "--runs", "1", "--jobs", "1", "--out", str(out)]) == 0
+    text = (out / "results.md").read_text()
+    assert text in capsys.readouterr().out
+    rows = re.findall(r"^\| (60|150) \| (live|box) \| .*$", text, re.M)
+    assert len(rows) == 8  # two tables × two sizes × two held-out sets
+    assert "| 60 | box | 50.0 % | 0.500 | 0.500 | 0.500 |" in text
+    assert "| predict_band, 100 rows | 300 µs |" in text

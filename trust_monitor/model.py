@@ -362,9 +362,11 @@ class STLModel:
         with torch.no_grad():
             return self._net(self.scaling.apply(self._check_psi(psi, feature_names))).numpy().astype(float)
 
-    def _require_fitted(self) -> None:
+    def _require_fitted(self, *, band: bool = False) -> None:
         if self._net is None:
             raise RuntimeError("the model is not fitted: call fit_levels first")
+        if band and self._band_net is None:
+            raise RuntimeError("this model has no band members (band_members=0): retrain it with some")
 
     def predict(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) trust in [-1, 1] (the ensemble mean)."""
@@ -381,15 +383,22 @@ class STLModel:
         trust is :meth:`predict`; the band is trust ± h(ψ) clipped to [-1, 1] (module docstring).
         One pass over all rows: call it once per hop with every robot's ψ.
         """
-        self._require_fitted()
-        if self._band_net is None:
-            raise RuntimeError("this model has no band members (band_members=0): retrain it with some")
-        psi = self._check_psi(psi, feature_names)
+        self._require_fitted(band=True)
+        trust, half = self._band_parts(self._check_psi(psi, feature_names))
+        return trust, np.maximum(trust - half, -1.0), np.minimum(trust + half, 1.0)
+
+    def band_half_width(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
+        """psi (N, F) -> (N,) h(ψ) before clipping: the band is trust ± h within [-1, 1]. Ranks
+        uncertainty also where the clipped band is already the whole range; inf when uncalibrated."""
+        self._require_fitted(band=True)
+        return self._band_parts(self._check_psi(psi, feature_names))[1]
+
+    def _band_parts(self, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """psi (N, F), checked -> (trust (N,), h (N,)), one pass of both networks."""
         trust, extra = self._forward(psi)
         cfg = self.config
         spread = np.sqrt(((extra - trust) ** 2).mean(axis=0))
-        half = self._band.q * (spread + cfg.band_floor) + cfg.band_distance * self._rated_distance(psi)
-        return trust, np.maximum(trust - half, -1.0), np.minimum(trust + half, 1.0)
+        return trust, self._band.q * (spread + cfg.band_floor) + cfg.band_distance * self._rated_distance(psi)
 
     def rated_distance(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) distance in box units to the nearest ψ rated in task a (the band's d)."""

@@ -6,8 +6,9 @@ preference pairs, the default model. Held out: windows of the same distribution 
 uniform over the feasible box (*box*). Against the participant's noiseless trust u:
 
 - **ranking**: MAE of the 20 % most uncertain predictions over the MAE of the 50 % least uncertain
-  (target ≥ 2), for the band's width and, for comparison, for the prediction's ensemble spread
-  (``uncertainty()``, all there was before the band) and for the distance to the nearest rating alone;
+  (target ≥ 2), ranked by the band's half-width h (before clipping to [-1, 1]), by the clipped band's
+  width (ties where the band is the whole range), and, for comparison, by the prediction's ensemble
+  spread (``uncertainty()``, all there was before the band) and by the distance to the nearest rating;
 - **coverage**: share of held-out points with lower ≤ u ≤ upper (target ≥ 80 %), and the mean width;
 - the spread's and the band's half-width's size next to the error's.
 
@@ -34,7 +35,7 @@ FULL = {"runs": 50, "test_size": 2000, "timing_repeats": 500}
 SIZES = (60, 150)  # ratings per run; every run also has 40 pairs
 PAIRS = 40
 HELD_OUT = ("live", "box")
-RANKINGS = ("band width", "ensemble spread", "distance to ratings")
+RANKINGS = ("band half-width h", "band width", "ensemble spread", "distance to ratings")
 TOP, BOTTOM = 0.2, 0.5  # the most uncertain share vs the least uncertain share
 
 
@@ -119,8 +120,8 @@ def run_one(spec: RunSpec) -> dict[tuple[int, str, str], float]:
             u = op.utility(x)
             trust, lower, upper = m.predict_band(x)
             error = np.abs(trust - u)
-            scores = {"band width": upper - lower, "ensemble spread": m.uncertainty(x),
-                      "distance to ratings": m.rated_distance(x)}
+            scores = {"band half-width h": m.band_half_width(x), "band width": upper - lower,
+                      "ensemble spread": m.uncertainty(x), "distance to ratings": m.rated_distance(x)}
             for ranking, score in scores.items():
                 out[(n, name, f"ratio {ranking}")] = error_ratio(error, score)
             out[(n, name, "coverage")] = float(np.mean((lower <= u) & (u <= upper)))
@@ -192,6 +193,9 @@ def markdown(outs: list[dict], settings: str, speed: list[tuple[str, float]]) ->
     def number(e):
         return f"{e.mean:.3f}" if e.n < 2 else f"{e.mean:.3f} [{e.low:.3f}, {e.high:.3f}]"
 
+    def share(n, held, measure):
+        return sum(o[(n, held, measure)] >= 2 for o in outs)
+
     lines = ["# Trust band benchmark (simulated operators)", "", settings,
              f"Runs: {len(outs)}. Training: n ratings + {PAIRS} pairs of per-robot windows (mostly healthy, a "
              f"faulty tail); the default model.",
@@ -200,11 +204,13 @@ def markdown(outs: list[dict], settings: str, speed: list[tuple[str, float]]) ->
              "## Errors of the most vs least uncertain predictions",
              "",
              f"MAE of the {TOP:.0%} most uncertain over the MAE of the {BOTTOM:.0%} least uncertain (target ≥ 2),",
-             "by what ranks them:", "",
-             "| ratings | held out | " + " | ".join(RANKINGS) + " |", "|---|---|" + "---|" * len(RANKINGS)]
+             f"by what ranks them; *runs ≥ 2*: runs (of {len(outs)}) where ranking by h reaches 2:", "",
+             "| ratings | held out | " + " | ".join(RANKINGS) + " | runs ≥ 2 |",
+             "|---|---|" + "---|" * (len(RANKINGS) + 1)]
     for n in SIZES:
         for held in HELD_OUT:
-            lines.append(f"| {n} | {held} | " + " | ".join(ratio(est(n, held, f"ratio {r}")) for r in RANKINGS) + " |")
+            lines.append(f"| {n} | {held} | " + " | ".join(ratio(est(n, held, f"ratio {r}")) for r in RANKINGS)
+                         + f" | {share(n, held, 'ratio band half-width h')} |")
     lines += ["", "## Coverage and size of the band", "",
               "| ratings | held out | band covers u (target ≥ 80 %) | mean band width | MAE | mean ensemble spread |",
               "|---|---|---|---|---|---|"]
