@@ -22,13 +22,15 @@ def measure(repeats: int, seed: int = 0) -> list[tuple[str, float, str]]:
     prefer = op.prefer(p, q, rng)
     low, high = feature_box()
     rows = []
-    for method in ("paper", "improved"):
+    # the band's members (band_members=10) train beside the prediction's; "no band" is the baseline
+    for method, options, label in (("paper", {}, "paper"), ("improved", {}, "improved"),
+                                   ("improved", {"band_members": 0}, "improved, no band")):
         for n_levels, n_pairs in ((60, 40), (100, 100)):
             def train():
-                STLModel(method, seed=seed, feature_set=TEAM_SET).fit_levels(psi[:n_levels], levels[:n_levels]).fit_preferences(
-                    p[:n_pairs], q[:n_pairs], prefer[:n_pairs])
+                STLModel(method, seed=seed, feature_set=TEAM_SET, **options).fit_levels(
+                    psi[:n_levels], levels[:n_levels]).fit_preferences(p[:n_pairs], q[:n_pairs], prefer[:n_pairs])
             budget = "budget < 2 s (100 labels)" if n_levels + n_pairs == 100 else "stricter than the budget"
-            rows.append((f"two-step training, {method}: {n_levels} ratings + {n_pairs} pairs",
+            rows.append((f"two-step training, {label}: {n_levels} ratings + {n_pairs} pairs",
                          _median_time(train, repeats), budget))
     for method, strategy in (("paper", "paper"), ("improved", "kcenter")):
         m = STLModel(method, seed=seed, feature_set=TEAM_SET).fit_levels(psi[:40], levels[:40])
