@@ -13,6 +13,7 @@ _LAZY = {
     "STLModel": "trust_monitor.model",
     "ModelConfig": "trust_monitor.model",
     "PRESETS": "trust_monitor.model",
+    "custom_feature_set": "trust_monitor.model",
     "propose_queries": "trust_monitor.active",
     "rank_candidates": "trust_monitor.active",
     "FeedbackStore": "trust_monitor.feedback",
@@ -24,6 +25,9 @@ _LAZY = {
     "register_feature": "trust_monitor.features",
     "FeatureSpec": "trust_monitor.features",
     "DEFAULT_FEATURES": "trust_monitor.features",
+    "FeatureSet": "trust_monitor.features",
+    "ROBOT_SET": "trust_monitor.features",
+    "TEAM_SET": "trust_monitor.features",
     "feature_box": "trust_monitor.features",
 }
 

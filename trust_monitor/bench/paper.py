@@ -10,9 +10,8 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
-from trust_monitor.bench.runner import positive, results_folder, run_all
+from trust_monitor.bench.runner import add_run_options, positive, results_folder, run_all
 
 HELP = "reproduce the paper's experiments with simulated operators (the default)"
 QUICK = {"runs": 4, "test_size": 500, "simulations": 300, "curve_sizes": (20, 40, 60), "timing_repeats": 3}
@@ -30,16 +29,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.epilog = ("examples:\n  trust-monitor bench --quick                 # CI-sized, under two minutes\n"
                      "  trust-monitor bench --runs 30 --out logs/b30  # 30 runs into logs/b30/\n"
                      "  trust-monitor bench uncertainty --quick     # another benchmark (see BENCHMARK)")
-    parser.add_argument("--quick", action="store_true",
-                        help="CI-sized run: 4 runs, 500 test items, 300 KS simulations, short curves (< 2 min)")
-    parser.add_argument("--out", type=Path, metavar="DIR", help="results folder (default: logs/bench_<timestamp>)")
-    parser.add_argument("--runs", type=positive, metavar="N",
-                        help=f"runs per setting, participant × seed (default {FULL['runs']}; {QUICK['runs']} with --quick)")
-    parser.add_argument("--participants", type=positive, metavar="P", default=10,
-                        help="simulated participants; run r uses participant r %% P and seed S + r // P (default 10)")
-    parser.add_argument("--seed", type=int, metavar="S", default=0, help="first seed (default 0)")
-    parser.add_argument("--jobs", type=positive, metavar="J", default=min(2, os.cpu_count() or 1),
-                        help="worker processes (default: 2, or 1 on a single core)")
+    add_run_options(parser, quick="CI-sized run: 4 runs, 500 test items, 300 KS simulations, short curves (< 2 min)",
+                    out_prefix="bench", runs=FULL["runs"], quick_runs=QUICK["runs"])
     parser.add_argument("--test-size", type=positive, metavar="N",
                         help=f"test items per test set (default {FULL['test_size']}; {QUICK['test_size']} with --quick)")
     parser.add_argument("--simulations", type=positive, metavar="B",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
 import signal
 import sys
 import time
@@ -18,6 +19,22 @@ def positive(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
     return value
+
+
+def add_run_options(parser: argparse.ArgumentParser, *, quick: str, out_prefix: str, runs: int,
+                    quick_runs: int) -> None:
+    """The options every benchmark takes: --quick (its help is ``quick``), --out, --runs, --participants,
+    --seed, --jobs. A run is one simulated participant and seed."""
+    parser.add_argument("--quick", action="store_true", help=quick)
+    parser.add_argument("--out", type=Path, metavar="DIR",
+                        help=f"results folder (default: logs/{out_prefix}_<timestamp>)")
+    parser.add_argument("--runs", type=positive, metavar="N",
+                        help=f"runs, participant × seed (default {runs}; {quick_runs} with --quick)")
+    parser.add_argument("--participants", type=positive, metavar="P", default=10,
+                        help="simulated participants; run r uses participant r %% P and seed S + r // P (default 10)")
+    parser.add_argument("--seed", type=int, metavar="S", default=0, help="first seed (default 0)")
+    parser.add_argument("--jobs", type=positive, metavar="J", default=min(2, os.cpu_count() or 1),
+                        help="worker processes (default: 2, or 1 on a single core)")
 
 
 def results_folder(out: Path | None, prefix: str) -> Path | None:

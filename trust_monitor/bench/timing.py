@@ -31,16 +31,16 @@ def measure(repeats: int, seed: int = 0) -> list[tuple[str, float, str]]:
                     psi[:n_levels], levels[:n_levels]).fit_preferences(p[:n_pairs], q[:n_pairs], prefer[:n_pairs])
             budget = "budget < 2 s (100 labels)" if n_levels + n_pairs == 100 else "stricter than the budget"
             rows.append((f"two-step training, {label}: {n_levels} ratings + {n_pairs} pairs",
-                         _median_time(train, repeats), budget))
+                         median_time(train, repeats), budget))
     for method, strategy in (("paper", "paper"), ("improved", "kcenter")):
         m = STLModel(method, seed=seed, feature_set=TEAM_SET).fit_levels(psi[:40], levels[:40])
         rows.append((f"20 queries, {strategy} strategy ({method} model)",
-                     _median_time(lambda: propose_queries(m, psi[:40], low, high, 20, strategy=strategy), repeats),
+                     median_time(lambda: propose_queries(m, psi[:40], low, high, 20, strategy=strategy), repeats),
                      "budget < 1 s"))
     return rows
 
 
-def _median_time(fn, repeats: int) -> float:
+def median_time(fn, repeats: int) -> float:
     times = []
     for _ in range(repeats):
         start = time.perf_counter()

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trust_monitor.bench.runner import positive, results_folder, run_all
+from trust_monitor.bench.runner import add_run_options, results_folder, run_all
 
 HELP = "check the trust band: errors where it is wide, coverage of the noiseless trust"
 QUICK = {"runs": 4, "test_size": 1000, "timing_repeats": 50}
@@ -56,17 +56,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "least uncertain predictions and count how often the band covers the noiseless trust.\n"
         "Writes results.md and prints it.")
     parser.epilog = "examples:\n  trust-monitor bench uncertainty --quick\n  trust-monitor bench uncertainty --runs 20"
-    parser.add_argument("--quick", action="store_true",
-                        help=f"CI-sized run: {QUICK['runs']} runs, {QUICK['test_size']} held-out points per set")
-    parser.add_argument("--out", type=Path, metavar="DIR",
-                        help="results folder (default: logs/bench_uncertainty_<timestamp>)")
-    parser.add_argument("--runs", type=positive, metavar="N",
-                        help=f"runs, participant × seed (default {FULL['runs']}; {QUICK['runs']} with --quick)")
-    parser.add_argument("--participants", type=positive, metavar="P", default=10,
-                        help="simulated participants; run r uses participant r %% P and seed S + r // P (default 10)")
-    parser.add_argument("--seed", type=int, metavar="S", default=0, help="first seed (default 0)")
-    parser.add_argument("--jobs", type=positive, metavar="J", default=min(2, os.cpu_count() or 1),
-                        help="worker processes (default: 2, or 1 on a single core)")
+    add_run_options(parser, quick=f"CI-sized run: {QUICK['runs']} runs, {QUICK['test_size']} held-out points per set",
+                    out_prefix="bench_uncertainty", runs=FULL["runs"], quick_runs=QUICK["runs"])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,12 +68,13 @@ def run(args: argparse.Namespace) -> int:
         return 1
     specs = [RunSpec(r % args.participants, args.seed + r // args.participants, args.participants,
                      preset["test_size"]) for r in range(runs)]
-    started = time.perf_counter()
+    load_before, started = os.getloadavg()[0], time.perf_counter()
     outs = run_all(specs, args.jobs, run_one)
     wall = time.perf_counter() - started
     settings = (f"Settings: {'--quick, ' if args.quick else ''}--runs {runs} --participants {args.participants} "
-                f"--seed {args.seed} --jobs {args.jobs}; {specs[0].test_size} held-out points per set; "
-                f"{wall:.0f} s.")
+                f"--seed {args.seed} --jobs {args.jobs}; {specs[0].test_size} held-out points per set. "
+                f"Runs took {wall:.0f} s; load average {load_before:.1f} at the start, "
+                f"{os.getloadavg()[0]:.1f} at the end (the machine is shared, so times are noisy).")
     text = markdown(outs, settings, timings(preset["timing_repeats"], args.seed))
     try:
         path = out / "results.md"
@@ -145,6 +137,7 @@ def error_ratio(error: np.ndarray, score: np.ndarray) -> float:
 def timings(repeats: int, seed: int) -> list[tuple[str, float]]:
     """(what, median seconds): predict_band on 100 rows; load of a saved model, warm and in a new process."""
     from trust_monitor.bench.flights import sample_robot_windows
+    from trust_monitor.bench.timing import median_time
     from trust_monitor.model import STLModel
     from trust_monitor.operators import population
 
@@ -156,20 +149,11 @@ def timings(repeats: int, seed: int) -> list[tuple[str, float]]:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.pt"
         m.save(path)
-        loaded = _median(lambda: STLModel.load(path), max(5, repeats // 50))
+        loaded = median_time(lambda: STLModel.load(path), max(5, repeats // 50))
         cold = _cold_load(path, 3)
-    return [("predict_band, 100 rows", _median(lambda: m.predict_band(rows), repeats)),
+    return [("predict_band, 100 rows", median_time(lambda: m.predict_band(rows), repeats)),
             ("STLModel.load (150 ratings, 5 + 10 members), warm process", loaded),
             ("new process: import trust_monitor.model (torch) + load", cold)]
-
-
-def _median(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def _cold_load(path: Path, repeats: int) -> float:
