@@ -190,6 +190,20 @@ def test_an_old_model_file_is_refused_in_one_line(tmp_path):
     assert "stl-model/1" in str(err.value) and "retrain" in str(err.value) and "\n" not in str(err.value)
 
 
+
+def test_a_damaged_model_file_is_refused_in_one_line(tmp_path, data):
+    _, psi, levels, _ = data
+    m = STLModel(seed=0, **FAST).fit_levels(psi, levels)
+    m.save(tmp_path / "m.pt")
+    state = torch.load(tmp_path / "m.pt", weights_only=True)
+    for key, damage in (("band", None), ("weights", {"weights.0": torch.zeros(2, 2)})):
+        torch.save({**state, key: damage} if damage is not None else
+                   {k: v for k, v in state.items() if k != key}, tmp_path / "bad.pt")
+        with pytest.raises(ValueError, match="is a damaged stl-model/2 file") as err:
+            STLModel.load(tmp_path / "bad.pt")
+        assert "\n" not in str(err.value)
+
+
 def test_loading_a_model_whose_feature_is_not_registered_names_the_feature(tmp_path, data):
     _, psi, levels, _ = data
     register_feature(FeatureSpec("climb_rate", "m/s", lambda w: 0.0, mean, -5.0, 5.0))

@@ -18,8 +18,8 @@ bootstrapped members did worse while tuning. Every option can be set alone:
 
 **The band** (:meth:`STLModel.predict_band`), both presets: ``band_members`` (10) extra networks, each
 trained on a Poisson(1) bootstrap resample of the ratings and pairs, beside the members whose mean is
-the prediction (those are untouched: the band members draw from their own generator). For ψ the
-half-width is
+the prediction. They are a separate network with its own random generator, trained in the same loop,
+so the prediction is bit-identical to a model without them. For ψ the half-width is
 
     h(ψ) = q · (s(ψ) + c0) + κ · d(ψ)
 
@@ -29,7 +29,7 @@ half-width is
   the members agree (they share one architecture and extrapolate alike);
 - q: split-conformal quantile of the out-of-bag scores (|rating − OOB prediction| − κ·d_loo) / (s_oob + c0)
   over the ratings, at ``band_coverage`` (0.8); d_loo is the distance to the nearest *other* rating.
-  Too few ratings for that quantile give q = ∞, the whole range.
+  Too few out-of-bag ratings for that quantile (fewer than 4 at 0.8) give q = ∞, the whole range.
 
 The band is calibrated against the ratings, which carry the operator's noise and the 0.5 step of the
 levels, so it covers the noiseless trust more often than ``band_coverage``. κ, c0 and the coverage were
@@ -488,6 +488,14 @@ class STLModel:
                              f"(this version reads {FORMAT})")
         if fmt != FORMAT:
             raise ValueError(f"{path} is not an STL model file ({FORMAT})")
+        try:
+            return cls._from_state(state, path)
+        except (KeyError, TypeError, AttributeError, RuntimeError) as err:  # a damaged or hand-made file
+            detail = " ".join(str(err).split())  # load_state_dict's message spans lines
+            raise ValueError(f"{path} is a damaged {FORMAT} file ({type(err).__name__}: {detail})") from None
+
+    @classmethod
+    def _from_state(cls, state: dict, path) -> "STLModel":
         fs = state["feature_set"]
         unknown = [n for n in fs["features"] if n not in REGISTRY]
         if unknown:
