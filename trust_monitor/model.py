@@ -18,8 +18,8 @@ bootstrapped members did worse while tuning. Every option can be set alone:
 
 **The band** (:meth:`STLModel.predict_band`), both presets: ``band_members`` (10) extra networks, each
 trained on a Poisson(1) bootstrap resample of the ratings and pairs, beside the members whose mean is
-the prediction (those are untouched: the band members draw from their own generator). For ψ the
-half-width is
+the prediction. They are a separate network with its own random generator, trained in the same loop,
+so the prediction is bit-identical to a model without them. For ψ the half-width is
 
     h(ψ) = q · (s(ψ) + c0) + κ · d(ψ)
 
@@ -29,7 +29,7 @@ half-width is
   the members agree (they share one architecture and extrapolate alike);
 - q: split-conformal quantile of the out-of-bag scores (|rating − OOB prediction| − κ·d_loo) / (s_oob + c0)
   over the ratings, at ``band_coverage`` (0.8); d_loo is the distance to the nearest *other* rating.
-  Too few ratings for that quantile give q = ∞, the whole range.
+  Too few out-of-bag ratings for that quantile (fewer than 4 at 0.8) give q = ∞, the whole range.
 
 The band is calibrated against the ratings, which carry the operator's noise and the 0.5 step of the
 levels, so it covers the noiseless trust more often than ``band_coverage``. κ, c0 and the coverage were
@@ -362,9 +362,11 @@ class STLModel:
         with torch.no_grad():
             return self._net(self.scaling.apply(self._check_psi(psi, feature_names))).numpy().astype(float)
 
-    def _require_fitted(self) -> None:
+    def _require_fitted(self, *, band: bool = False) -> None:
         if self._net is None:
             raise RuntimeError("the model is not fitted: call fit_levels first")
+        if band and self._band_net is None:
+            raise RuntimeError("this model has no band members (band_members=0): retrain it with some")
 
     def predict(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) trust in [-1, 1] (the ensemble mean)."""
@@ -381,15 +383,22 @@ class STLModel:
         trust is :meth:`predict`; the band is trust ± h(ψ) clipped to [-1, 1] (module docstring).
         One pass over all rows: call it once per hop with every robot's ψ.
         """
-        self._require_fitted()
-        if self._band_net is None:
-            raise RuntimeError("this model has no band members (band_members=0): retrain it with some")
-        psi = self._check_psi(psi, feature_names)
+        self._require_fitted(band=True)
+        trust, half = self._band_parts(self._check_psi(psi, feature_names))
+        return trust, np.maximum(trust - half, -1.0), np.minimum(trust + half, 1.0)
+
+    def band_half_width(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
+        """psi (N, F) -> (N,) h(ψ) before clipping: the band is trust ± h within [-1, 1]. Ranks
+        uncertainty also where the clipped band is already the whole range; inf when uncalibrated."""
+        self._require_fitted(band=True)
+        return self._band_parts(self._check_psi(psi, feature_names))[1]
+
+    def _band_parts(self, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """psi (N, F), checked -> (trust (N,), h (N,)), one pass of both networks."""
         trust, extra = self._forward(psi)
         cfg = self.config
         spread = np.sqrt(((extra - trust) ** 2).mean(axis=0))
-        half = self._band.q * (spread + cfg.band_floor) + cfg.band_distance * self._rated_distance(psi)
-        return trust, np.maximum(trust - half, -1.0), np.minimum(trust + half, 1.0)
+        return trust, self._band.q * (spread + cfg.band_floor) + cfg.band_distance * self._rated_distance(psi)
 
     def rated_distance(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) distance in box units to the nearest ψ rated in task a (the band's d)."""
@@ -484,6 +493,14 @@ class STLModel:
                              f"(this version reads {FORMAT})")
         if fmt != FORMAT:
             raise ValueError(f"{path} is not an STL model file ({FORMAT})")
+        try:
+            return cls._from_state(state, path)
+        except (KeyError, TypeError, AttributeError, RuntimeError) as err:  # a damaged or hand-made file
+            detail = " ".join(str(err).split())  # load_state_dict's message spans lines
+            raise ValueError(f"{path} is a damaged {FORMAT} file ({type(err).__name__}: {detail})") from None
+
+    @classmethod
+    def _from_state(cls, state: dict, path) -> "STLModel":
         fs = state["feature_set"]
         unknown = [n for n in fs["features"] if n not in REGISTRY]
         if unknown:
