@@ -13,6 +13,8 @@ import importlib
 BENCHMARKS: dict[str, str] = {
     "paper": "trust_monitor.bench.paper",
     "uncertainty": "trust_monitor.bench.uncertainty",
+    "escalation": "trust_monitor.bench.escalation",
+    "load": "trust_monitor.bench.load",
 }
 DEFAULT = next(iter(BENCHMARKS))
 

@@ -47,6 +47,9 @@ RECALL_WINDOW_S = 30.0
 SCHEDULE_PERIOD_S = 60.0  # the baseline: ask about every robot once a minute
 
 
+HELP = "recall, false alarms, latency and prompts on fault flights of the fake SITL, vs threshold alarms"
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="12 test flights, 6 tuning flights, shorter (CI-sized)")
     parser.add_argument("--flights", type=int, default=40, help="test flights (default %(default)s)")
