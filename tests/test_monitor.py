@@ -215,3 +215,21 @@ def test_bad_arguments_and_missing_files_get_one_line(argv, code, says, tmp_path
     proc = tm(*argv)
     assert proc.returncode == code and says in proc.stderr
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_when_every_link_goes_silent_the_airborne_robots_are_link_lost():
+    """No windows are cut when nobody talks, so the monitor makes the hop itself (receive-time rule)."""
+    from bridge.ingest import Ingest
+    from bridge.synthetic import team_stream
+
+    ingest, got = Ingest(IngestConfig(stale_s=3.0)), Events()
+    monitor = TrustMonitor(load_model(), ingest, [got])
+    ingest.listeners.append(monitor)
+    last = 0
+    for chunk in team_stream(vehicles=3, seconds=40.0):
+        ingest.feed(chunk)
+        last = chunk.recv_ns
+    assert not got.escalations and {r.state for r in got.records[-3:]} == {"flying"}
+    ingest.tick(last + 4 * 10**9)  # the live loop ticks while the links are silent
+    opened = [e for e in got.escalations if e["event"] == "open"]
+    assert sorted((e["sysid"], e["reason"]) for e in opened) == [(1, "link_lost"), (2, "link_lost"), (3, "link_lost")]
