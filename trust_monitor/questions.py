@@ -5,7 +5,8 @@ low-trust boundary (the model cannot tell low from not low) or its features lie 
 the model was trained on (distance in the feasible box scaled to [-1, 1], beyond ``far``). Among the
 candidates of a hop the active-learning pool score (``active.rank_candidates``: least confidence, then
 k-center distance to the labelled data) picks one. The budget is for the whole team, on team time:
-at most ``per_hour`` questions in any hour and at least ``min_gap_s`` between two, and the same robot
+at most ``per_hour`` questions in any hour and at least ``min_gap_s`` between two (default: the
+budget spread evenly, 3600 / per_hour = 300 s), and the same robot
 is not asked about again within ``robot_gap_s``. Every other question asks for a preference when a
 second flying robot's trust is within ``prefer_within`` of the first's (the pair the model is least
 sure how to order), else for a rating. A question expires unanswered after ``expire_s``.
@@ -40,7 +41,7 @@ SCHEMA = {
 @dataclass(frozen=True)
 class QuestionConfig:
     per_hour: int = 12
-    min_gap_s: float = 60.0
+    min_gap_s: float | None = None  # None: the hour's budget spread evenly, 3600 / per_hour
     robot_gap_s: float = 300.0
     expire_s: float = 60.0
     boundary: float = -0.25
@@ -48,8 +49,13 @@ class QuestionConfig:
     prefer_within: float = 0.25
 
     def __post_init__(self) -> None:
-        if self.per_hour < 0 or self.min_gap_s < 0 or self.expire_s <= 0 or self.far <= 0:
+        if self.per_hour < 0 or (self.min_gap_s is not None and self.min_gap_s < 0) or self.expire_s <= 0 \
+                or self.far <= 0:
             raise ValueError("per_hour and min_gap_s >= 0, expire_s and far > 0")
+
+    @property
+    def gap_s(self) -> float:
+        return self.min_gap_s if self.min_gap_s is not None else 3600.0 / max(self.per_hour, 1)
 
 
 @dataclass
@@ -67,7 +73,7 @@ class QuestionPicker:
         c = self.config
         while self.asked and self.asked[0] <= t - 3600.0:
             self.asked.popleft()
-        if len(self.asked) >= c.per_hour or (self.asked and t - self.asked[-1] < c.min_gap_s):
+        if len(self.asked) >= c.per_hour or (self.asked and t - self.asked[-1] < c.gap_s):
             return []
         flying = [r for r in records if r.state == "flying" and r.scored and r.sysid not in escalated]
         labelled = self._labelled()

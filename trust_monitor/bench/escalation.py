@@ -55,7 +55,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flights", type=int, default=40, help="test flights (default %(default)s)")
     parser.add_argument("--tune-flights", type=int, default=16,
                         help="flights on other seeds to tune the threshold alarms (default %(default)s)")
-    parser.add_argument("--seconds", type=float, default=240.0, help="simulated seconds a flight (default %(default)s)")
+    parser.add_argument("--seconds", type=float, default=400.0, help="simulated seconds a flight (default %(default)s)")
     parser.add_argument("--speedup", type=float, default=60.0, help="simulation speed-up (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="first seed (default %(default)s)")
     parser.add_argument("--model", type=Path, help="model file (default: the bundled model)")
@@ -135,6 +135,7 @@ class Scores:
     hours: float = 0.0
     robot_hours: float = 0.0
     per_kind: dict[str, list[int]] = field(default_factory=dict)  # kind -> [caught, total]
+    kind_latencies: dict[str, list[float]] = field(default_factory=dict)
 
     @property
     def recall(self) -> float:
@@ -145,13 +146,17 @@ class Scores:
         return self.false / self.healthy_hours if self.healthy_hours else math.nan
 
 
-def score_alarms(result: FlightResult, alarms: list[tuple[int, str, float]], hop_s: float = 1.0) -> Scores:
-    """Score alarms [(sysid, reason, opened_t)] of one flight against its faults."""
+def score_alarms(result: FlightResult, alarms: list[tuple[int, str, float]],
+                 kinds: tuple[str, ...] = tuple(RULE_OF)) -> Scores:
+    """Score alarms [(sysid, reason, opened_t)] of one flight against its faults of `kinds` (recall,
+    latency); an alarm on a robot before its first fault of any kind is a false one."""
     s = Scores()
     onsets: dict[int, list[dict]] = {}
     for f in result.faults:
         onsets.setdefault(f["sysid"], []).append(f)
     for f in result.faults:
+        if f["kind"] not in kinds:
+            continue
         s.faults += 1
         hit = [t - f["t_team"] for sysid, reason, t in alarms
                if sysid == f["sysid"] and reason == RULE_OF[f["kind"]] and 0 <= t - f["t_team"] <= RECALL_WINDOW_S]
@@ -161,6 +166,7 @@ def score_alarms(result: FlightResult, alarms: list[tuple[int, str, float]], hop
             s.caught += 1
             kind[0] += 1
             s.latencies.append(min(hit))
+            s.kind_latencies.setdefault(f["kind"], []).append(min(hit))
     for sysid, reason, t in alarms:
         first = min((f["t_team"] for f in onsets.get(sysid, [])), default=math.inf)
         if t < first:
@@ -220,13 +226,14 @@ def total(scores: list[Scores]) -> Scores:
             kk = out.per_kind.setdefault(k, [0, 0])
             kk[0] += c
             kk[1] += n
+        for k, lat in s.kind_latencies.items():
+            out.kind_latencies.setdefault(k, []).extend(lat)
     return out
 
 
-def trust_only(result: FlightResult) -> FlightResult:
-    """The flight with only its trust-kind faults (what threshold alarms compete on)."""
-    return FlightResult(result.seed, [f for f in result.faults if f["kind"] in TRUST_KINDS], result.t_first,
-                        result.t_last, result.hops, result.escalations, result.questions)
+def trust_alarms(alarms: list[tuple[int, str, float]]) -> list[tuple[int, str, float]]:
+    """The low-trust alarms only: what threshold alarms compete with."""
+    return [a for a in alarms if a[1] == "low_trust"]
 
 
 def tune_thresholds(flights: list[FlightResult], recall: float) -> tuple[float, float, float]:
@@ -237,7 +244,7 @@ def tune_thresholds(flights: list[FlightResult], recall: float) -> tuple[float, 
     for a in (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0):
         for b in (0.1, 0.15, 0.2, 0.3, 0.4):
             for c in (1.5, 2.5, 4.0):
-                s = total([score_alarms(trust_only(f), threshold_alarms(f, (a, b, c))) for f in flights])
+                s = total([score_alarms(f, threshold_alarms(f, (a, b, c)), TRUST_KINDS) for f in flights])
                 if s.recall >= recall and s.false_per_hour < best_false:
                     best, best_false = (a, b, c), s.false_per_hour
                 if s.recall > fallback_recall:
@@ -262,10 +269,10 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
     for s, f in zip(per, test):
         s.prompts = len(f.escalations) + f.questions
     m = total(per)
-    trust_per = [score_alarms(trust_only(f), monitor_alarms(f)) for f in test]
+    trust_per = [score_alarms(f, trust_alarms(monitor_alarms(f)), TRUST_KINDS) for f in test]
     trust_m = total(trust_per)
     thresholds = tune_thresholds(tune, trust_m.recall)
-    base_per = [score_alarms(trust_only(f), threshold_alarms(f, thresholds)) for f in test]
+    base_per = [score_alarms(f, threshold_alarms(f, thresholds), TRUST_KINDS) for f in test]
     base = total(base_per)
     schedule_per_hour = 6 * 3600.0 / SCHEDULE_PERIOD_S
     prompts_per_hour = m.prompts / m.hours if m.hours else math.nan
@@ -281,7 +288,9 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
     return {
         "flights": len(test), "tuning_flights": len(tune), "faults": m.faults, "wall_s": round(wall_s, 1),
         "recall": m.recall, "recall_ci": boot_ci([(s.caught, s.faults) for s in per]),
-        "recall_by_kind": {k: {"caught": c, "faults": n} for k, (c, n) in sorted(m.per_kind.items())},
+        "recall_by_kind": {k: {"caught": c, "faults": n,
+                               "latency_median_s": float(np.median(m.kind_latencies[k])) if k in m.kind_latencies
+                               else None} for k, (c, n) in sorted(m.per_kind.items())},
         "false_per_healthy_robot_hour": m.false_per_hour,
         "false_ci": boot_ci([(s.false, s.healthy_hours) for s in per]),
         "false_escalations": m.false, "healthy_robot_hours": m.healthy_hours,
@@ -321,7 +330,9 @@ def render(r: dict) -> str:
         f"{t['threshold_recall']:.1%}), false alarms per healthy robot-hour | {t['monitor_false_per_hour']:.2f} vs "
         f"{t['threshold_false_per_hour']:.2f} | {ci(t['monitor_false_ci'])} vs {ci(t['threshold_false_ci'])} | fewer |",
         "",
-        "Recall by fault kind: " + ", ".join(f"{k} {v['caught']}/{v['faults']}" for k, v in r["recall_by_kind"].items()),
+        "Recall by fault kind (median latency): " + ", ".join(
+            f"{k} {v['caught']}/{v['faults']}" + (f" ({v['latency_median_s']:.0f} s)" if v["latency_median_s"] is not None else "")
+            for k, v in r["recall_by_kind"].items()),
         f"Threshold alarms tuned to: formation error > {t['threshold']['formation_error_m']} m, heading variance > "
         f"{t['threshold']['heading_variance']}, |speed − team median| > {t['threshold']['speed_off_team_mps']} m/s "
         "(3-hop dwell).",
@@ -330,7 +341,7 @@ def render(r: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    n, tune_n, seconds = (12, 6, 200.0) if args.quick else (args.flights, args.tune_flights, args.seconds)
+    n, tune_n, seconds = (12, 6, 300.0) if args.quick else (args.flights, args.tune_flights, args.seconds)
     try:
         model = load_model(args.model)
     except ValueError as err:
