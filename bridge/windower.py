@@ -32,7 +32,9 @@ from bridge.window import Window
 COLUMNS = ("n", "e", "d", "vn", "ve", "vd", "heading", "battery", "roll", "pitch")
 EXTRA = ("battery", "roll", "pitch")
 _EXTRA_AT = {name: COLUMNS.index(name) for name in EXTRA}
-_HEADING_AT = 1 + COLUMNS.index("heading")  # column in a Track's buffer
+_HEADING = COLUMNS.index("heading")
+_UNWRAPPED_AT = 1 + len(COLUMNS)  # column of the unwrapped heading in a Track's buffer
+_TAU = 2 * math.pi
 
 
 @dataclass(frozen=True)
@@ -47,15 +49,19 @@ class WindowConfig:
 
 class Track:
     """One robot's samples, strictly increasing in time, in a numpy ring that compacts or grows
-    when full; column 0 is team time, then COLUMNS. `k`: the next window ends at k * hop_s."""
+    when full; column 0 is team time, then COLUMNS, then the heading unwrapped (each step the short
+    way, kept as samples arrive, so interpolating headings needs no unwrap per window).
+    `k`: the next window ends at k * hop_s."""
 
-    __slots__ = ("buf", "lo", "hi", "k", "latest")
+    __slots__ = ("buf", "lo", "hi", "k", "latest", "heading", "unwrapped", "heading_gaps")
 
     def __init__(self, capacity: int = 256):
-        self.buf = np.empty((capacity, 1 + len(COLUMNS)))
+        self.buf = np.empty((capacity, 2 + len(COLUMNS)))
         self.lo = self.hi = 0  # live samples are buf[lo:hi]
         self.k: int | None = None  # None until a sample starts a window
         self.latest = -math.inf
+        self.heading = self.unwrapped = math.nan  # the last known heading, and it unwrapped
+        self.heading_gaps = False  # some sample had no heading
 
     def __len__(self) -> int:
         return self.hi - self.lo
@@ -69,7 +75,16 @@ class Track:
         dropped = 0
         if self.hi == len(self.buf):
             dropped = self._make_room(max_samples)
-        self.buf[self.hi] = (t, *row)
+        h = row[_HEADING]
+        if h != h:  # NaN: no heading in this sample
+            self.heading_gaps = True
+        elif self.unwrapped != self.unwrapped:
+            self.heading = self.unwrapped = h
+        else:
+            step = h - self.heading
+            self.unwrapped += step - _TAU * round(step / _TAU)
+            self.heading = h
+        self.buf[self.hi] = (t, *row, self.unwrapped if h == h else math.nan)
         self.hi += 1
         self.latest = t
         return dropped
@@ -264,11 +279,14 @@ class Windower:
             return
         for c in range(3):
             pos[:, c] = np.interp(u, tj, tr.buf[i0:i1, 1 + c], left=np.nan, right=np.nan)
-        h = tr.buf[i0:i1, _HEADING_AT]
-        known = np.isfinite(h)  # a robot may not report its heading (yet)
-        if known.any():
-            h = np.interp(u, tj[known], np.unwrap(h[known]), left=np.nan, right=np.nan)
-            heading[:] = (h + np.pi) % (2 * np.pi) - np.pi
+        h, th = tr.buf[i0:i1, _UNWRAPPED_AT], tj
+        if tr.heading_gaps:  # a robot may not report its heading (yet)
+            known = np.isfinite(h)
+            h, th = h[known], tj[known]
+        if len(h):
+            heading[:] = np.interp(u, th, h, left=np.nan, right=np.nan)
+            np.remainder(heading + np.pi, _TAU, out=heading)
+            heading -= np.pi
         else:
             heading[:] = np.nan
         if len(tj) > 1 and (np.diff(tj) > g).any():
