@@ -1,6 +1,6 @@
 """Does a fault on one robot move only that robot's features? Six fake vehicles through the bridge.
 
-    python -m trust_monitor.bench.isolation                 # the issue's flight at 25x (about 16 s)
+    python -m trust_monitor.bench.isolation                 # the issue's flight at 25x (about 20 s)
     python -m trust_monitor.bench.isolation --speedup 100   # the same, faster
     python -m trust_monitor.bench.isolation --pairs         # each fault against the healthy flight
 
