@@ -48,6 +48,20 @@ class FlownRun:
     ingest: Ingest
     truth: list[dict]
     chunks: list[RawChunk] | None  # every chunk received (and sent), if kept
+    kernel_drops: int | None = None  # UDP datagrams the kernel dropped meanwhile (any socket), Linux
+
+
+def kernel_udp_drops() -> int | None:
+    """The kernel's count of UDP datagrams dropped for a full receive buffer (Linux /proc/net/snmp,
+    all sockets), or None where it is not available. A busy machine at a high speed-up loses some."""
+    try:
+        lines = Path("/proc/net/snmp").read_text().splitlines()
+    except OSError:
+        return None
+    rows = [line.split() for line in lines if line.startswith("Udp:")]
+    if len(rows) < 2 or "RcvbufErrors" not in rows[0]:
+        return None
+    return int(rows[1][rows[0].index("RcvbufErrors")])
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -67,6 +81,7 @@ def fly(flight: Flight, listeners: Callable[[Ingest], Sequence] = lambda ingest:
     sender = Sender(links, on_tx=chunks.append if keep_chunks else None)
     ingest.listeners.append(Guidance(sender, ingest.robots))
     ingest.listeners += listeners(ingest)
+    drops0 = kernel_udp_drops()
     with tempfile.TemporaryDirectory() as tmp:
         truth_path = Path(tmp) / "truth.jsonl"
         cfg = SitlConfig(vehicles=flight.vehicles, seed=flight.seed, scenario=flight.scenario(),
@@ -84,7 +99,8 @@ def fly(flight: Flight, listeners: Callable[[Ingest], Sequence] = lambda ingest:
                     ingest.feed(c)
         ingest.finish()
         truth = read_truth(truth_path)
-    return FlownRun(flight, ingest, truth, chunks)
+    drops1 = kernel_udp_drops()
+    return FlownRun(flight, ingest, truth, chunks, None if drops0 is None or drops1 is None else drops1 - drops0)
 
 
 def fault_onsets(truth: list[dict]) -> list[dict]:

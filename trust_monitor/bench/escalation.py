@@ -88,6 +88,7 @@ class FlightResult:
     hops: list[tuple[float, list]] = field(default_factory=list)  # (t, [(sysid, state, trust, upper, features)])
     escalations: list[dict] = field(default_factory=list)  # open events
     questions: int = 0
+    kernel_drops: int | None = None  # datagrams the kernel dropped during the flight (a loaded machine)
 
 
 class _Collect:
@@ -118,6 +119,7 @@ def fly_all(seeds, seconds, speedup, model, label: str) -> list[FlightResult]:
         flight = bench_flight(seed, seconds, speedup)
         result = FlightResult(flight.seed, [], math.nan, math.nan)
         run = fly(flight, lambda ingest: [TrustMonitor(model, ingest, [_Collect(result)])])
+        result.kernel_drops = run.kernel_drops
         out.append(finish(result, run.truth))
     return out
 
@@ -136,6 +138,7 @@ class Scores:
     robot_hours: float = 0.0
     per_kind: dict[str, list[int]] = field(default_factory=dict)  # kind -> [caught, total]
     kind_latencies: dict[str, list[float]] = field(default_factory=dict)
+    false_by_reason: dict[str, int] = field(default_factory=dict)
 
     @property
     def recall(self) -> float:
@@ -171,6 +174,7 @@ def score_alarms(result: FlightResult, alarms: list[tuple[int, str, float]],
         first = min((f["t_team"] for f in onsets.get(sysid, [])), default=math.inf)
         if t < first:
             s.false += 1
+            s.false_by_reason[reason] = s.false_by_reason.get(reason, 0) + 1
     span = result.t_last - result.t_first if math.isfinite(result.t_first) else 0.0
     robots = {sysid for _, recs in result.hops for sysid, *_ in recs}
     for sysid in robots:
@@ -228,6 +232,8 @@ def total(scores: list[Scores]) -> Scores:
             kk[1] += n
         for k, lat in s.kind_latencies.items():
             out.kind_latencies.setdefault(k, []).extend(lat)
+        for k, n in s.false_by_reason.items():
+            out.false_by_reason[k] = out.false_by_reason.get(k, 0) + n
     return out
 
 
@@ -294,6 +300,9 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
         "false_per_healthy_robot_hour": m.false_per_hour,
         "false_ci": boot_ci([(s.false, s.healthy_hours) for s in per]),
         "false_escalations": m.false, "healthy_robot_hours": m.healthy_hours,
+        "false_by_reason": m.false_by_reason,
+        "kernel_drops": sum(f.kernel_drops or 0 for f in test + tune),
+        "flights_with_drops": sum(1 for f in test + tune if f.kernel_drops),
         "latency_median_s": float(np.median(lat)) if len(lat) else math.nan, "latency_median_ci": lat_ci(50),
         "latency_p90_s": float(np.percentile(lat, 90)) if len(lat) else math.nan, "latency_p90_ci": lat_ci(90),
         "prompts_per_hour": prompts_per_hour, "schedule_prompts_per_hour": schedule_per_hour,
@@ -333,6 +342,10 @@ def render(r: dict) -> str:
         "Recall by fault kind (median latency): " + ", ".join(
             f"{k} {v['caught']}/{v['faults']}" + (f" ({v['latency_median_s']:.0f} s)" if v["latency_median_s"] is not None else "")
             for k, v in r["recall_by_kind"].items()),
+        "False escalations by reason: " + (", ".join(f"{k} {n}" for k, n in sorted(r["false_by_reason"].items()))
+                                            or "none") + f"; UDP datagrams the kernel dropped: {r['kernel_drops']} "
+        f"(in {r['flights_with_drops']} of {r['flights'] + r['tuning_flights']} flights: a loaded machine at a "
+        "high speed-up loses some, and a robot silent for 3 s of team time is link_lost).",
         f"Threshold alarms tuned to: formation error > {t['threshold']['formation_error_m']} m, heading variance > "
         f"{t['threshold']['heading_variance']}, |speed − team median| > {t['threshold']['speed_off_team_mps']} m/s "
         "(3-hop dwell).",

@@ -33,6 +33,7 @@ from bridge.replay import replay
 from trust_monitor.commands.replay import rescore
 from trust_monitor.default_model import load_model
 from trust_monitor.monitor import McapSink, TrustMonitor
+from trust_monitor.sitl_flights import kernel_udp_drops
 
 
 HELP = "100 vehicles live at 1x (CPU, frame -> trust latency) and replay + scoring of a one-hour recording"
@@ -47,18 +48,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--minutes", type=float, default=60.0, help="recording to replay (default %(default)s)")
     parser.add_argument("--repeats", type=int, default=3, help="replay repeats (default %(default)s)")
     parser.add_argument("--model", type=Path, help="model file (default: the bundled model)")
-
-
-def _udp_rcvbuf_errors() -> int | None:
-    """The kernel's count of UDP datagrams dropped for a full receive buffer (Linux), or None."""
-    try:
-        lines = Path("/proc/net/snmp").read_text().splitlines()
-    except OSError:
-        return None
-    rows = [line.split() for line in lines if line.startswith("Udp:")]
-    if len(rows) < 2 or "RcvbufErrors" not in rows[0]:
-        return None
-    return int(rows[1][rows[0].index("RcvbufErrors")])
 
 
 class _Latency:
@@ -97,7 +86,7 @@ def live(vehicles: int, seconds: float, warmup: float, model) -> dict:
             while not stop.is_set():
                 now = time.monotonic()
                 if cpu0 is None and now >= t_end_warm:
-                    cpu0, wall0, drops0 = time.process_time(), now, _udp_rcvbuf_errors()
+                    cpu0, wall0, drops0 = time.process_time(), now, kernel_udp_drops()
                     latency.measuring = True
                 if cpu0 is not None and now - wall0 >= seconds:
                     break
@@ -107,7 +96,7 @@ def live(vehicles: int, seconds: float, warmup: float, model) -> dict:
                     ingest.feed(c)
                 if not chunks:
                     ingest.tick(time.time_ns())
-            cpu, wall, drops1 = time.process_time() - cpu0, time.monotonic() - wall0, _udp_rcvbuf_errors()
+            cpu, wall, drops1 = time.process_time() - cpu0, time.monotonic() - wall0, kernel_udp_drops()
         finally:
             child.stop()
             links.close()
