@@ -100,6 +100,12 @@ class TeamFrame:
                 math.radians(dlon) * self._m_per_rad_lon,
                 alt0 - alt)
 
+    def lla(self, north: float, east: float, down: float) -> tuple[float, float, float]:
+        """(north, east, down) m about the origin -> (lat, lon deg; alt m MSL): the inverse of `ned`."""
+        lat0, lon0, alt0 = self.origin
+        lon = lon0 + math.degrees(east / self._m_per_rad_lon)
+        return (lat0 + math.degrees(north / self._m_per_rad_lat), (lon + 180.0) % 360.0 - 180.0, alt0 - down)
+
 
 # ---------------------------------------------------------------- the state
 

@@ -1,0 +1,214 @@
+"""The Rerun view: a saved .rrd read back with rerun's own reader and CLI has the entities, and its trust
+rows are the records fed in (values and team times)."""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import pyarrow as pa
+import pytest
+
+import trust_monitor.views  # noqa: F401
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from bridge.state import RobotState, TeamFrame
+from trust_monitor.views import sinks
+from trust_monitor.views.rerun_view import RerunView, ViewConfig, level_colour
+
+RERUN = Path(sys.executable).parent / "rerun"
+T0 = 1.8e9
+ORIGIN = (47.397742, 8.545594, 488.0)
+
+
+@pytest.fixture(autouse=True)
+def strict_rerun():
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(False)
+
+
+def fly(view: RerunView, robots: int = 6, hops: int = 40) -> list[dict]:
+    """Feed `hops` hops of a team moving north; uav3 has no trust for its first 3 hops. Returns the records."""
+    frame = TeamFrame(ORIGIN)
+    states = {i: RobotState(i) for i in range(1, robots + 1)}
+    fed = []
+    view.set_plan([(0, 0, -20), (200, 0, -20), (200, 200, -20)], [(200, 200, -20)], (0, 0, 0))
+    for k in range(hops):
+        recs = []
+        for i, s in states.items():
+            n, e, d = 4.0 * k, 10.0 * i, -20.0
+            s.pos_ned = (n, e, d)
+            s.lat, s.lon, s.alt = frame.lla(n, e, d)
+            s.home, s.home_ned = ORIGIN, (0.0, 0.0, 0.0)
+            trust = None if (i == 3 and k < 3) else round(math.sin(k / 7 + i), 4)
+            level = None if trust is None else max(-1.0, min(1.0, round(trust * 2) / 2))
+            recs.append({"t": T0 + k + 0.5, "sysid": i, "trust": trust, "level": level,
+                         "lower": None if trust is None else trust - 0.2, "upper": None if trust is None else trust + 0.1,
+                         "state": "flying" if trust is not None else "no_data", "model": "test",
+                         "features": {"avg_speed": 4.0, "formation_error": 0.5, "heading_variance": 0.01},
+                         "window": [T0 + k - 9.5, T0 + k + 0.5]})
+        view.on_hop(T0 + k + 0.5, recs, states)
+        fed += recs
+        if k == 10:
+            view.on_event(None, "uav2 low_trust opened (driver formation_error)", "warn")
+    return fed
+
+
+def chunks(path: Path) -> list:
+    return list(RrdReader(path).stream())
+
+
+def rows(path: Path, entity: str, component: str) -> list[tuple[int, list]]:
+    """(time ns, value) rows of one component of one entity, time order."""
+    out = []
+    for ch in chunks(path):
+        if ch.entity_path != entity or ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        if component not in rb.schema.names:
+            continue
+        times = rb.column("time").cast(pa.int64()).to_pylist()
+        out += [(t, v) for t, v in zip(times, rb.column(component).to_pylist()) if v is not None]
+    return sorted(out, key=lambda r: r[0])
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rrd") / "run.rrd"
+    rr.set_strict_mode(True)
+    rec = rr.RecordingStream("trust-monitor-test")
+    rec.save(path)
+    view = RerunView(rec, ViewConfig(flush_s=1e9, flush_hops=7))  # sends every 7 hops, and at close
+    fed = fly(view)
+    view.close()
+    return path, fed, view
+
+
+def test_entities_and_timelines(saved):
+    path, _, view = saved
+    entities = {ch.entity_path for ch in chunks(path)}
+    for i in range(1, 7):
+        assert {f"/map/uav{i}", f"/world/uav{i}", f"/trust/uav{i}", f"/trust/uav{i}/band"} <= entities
+    assert {"/events", "/trust/boundaries", "/world/home", "/map/home", "/world/plan/route",
+            "/map/plan/route", "/map/plan/targets"} <= entities
+    for ch in chunks(path):
+        if not ch.is_static and ch.entity_path.startswith(("/map", "/world", "/trust", "/events")):
+            assert sorted(ch.timeline_names) == ["step", "time"], ch.entity_path
+    assert view.sends < 40 * 6 * 4  # batched: far fewer chunks than one per hop per entity
+
+
+def test_trust_rows_match_the_records(saved):
+    path, fed, _ = saved
+    for i in range(1, 7):
+        want = [(round(r["t"] * 1e9), r["trust"]) for r in fed if r["sysid"] == i and r["trust"] is not None]
+        got = [(t, v[0]) for t, v in rows(path, f"/trust/uav{i}", "Scalars:scalars")]
+        assert [t for t, _ in got] == [t for t, _ in want]
+        assert [v for _, v in got] == pytest.approx([v for _, v in want], abs=1e-12)
+    band = rows(path, "/trust/uav2/band", "Scalars:scalars")
+    first = next(r for r in fed if r["sysid"] == 2)
+    assert band[0][1] == pytest.approx([first["lower"], first["upper"]])
+    assert len(rows(path, "/trust/uav3", "Scalars:scalars")) == 40 - 3  # null trust: no row
+
+
+def test_positions_coloured_by_level_and_trails(saved):
+    path, fed, _ = saved
+    pts = rows(path, "/map/uav1", "GeoPoints:positions")
+    assert len(pts) == 40
+    lat, lon, _ = TeamFrame(ORIGIN).lla(4.0 * 39, 10.0, -20.0)
+    assert pts[-1][1][0] == pytest.approx([lat, lon], abs=1e-9)
+    colours = rows(path, "/map/uav1", "GeoPoints:colors")
+    levels = [r["level"] for r in fed if r["sysid"] == 1]
+    assert [c[0] for _, c in colours] == [level_colour(lv) for lv in levels]
+    trail = rows(path, "/world/uav1", "LineStrips3D:strips")[-1][1]
+    points = [p for strip in trail for p in strip]
+    assert points[-1] == pytest.approx([4.0 * 39, 10.0, -20.0])
+    assert min(p[0] for p in points) >= 4.0 * 39 - 4.0 * 60  # the last 60 s of team time only
+    uav3 = rows(path, "/map/uav3", "GeoPoints:colors")
+    assert uav3[0][1][0] == level_colour(None)  # no trust yet: grey
+
+
+def test_static_styling_never_hides_a_timed_component(saved):
+    path, _, _ = saved
+    static, timed = set(), set()
+    for ch in chunks(path):
+        names = {n for n in ch.to_record_batch().schema.names if ":" in n}
+        (static if ch.is_static else timed).update((ch.entity_path, n) for n in names)
+    assert not (static & timed)
+
+
+def test_event_log(saved):
+    path, _, _ = saved
+    texts = rows(path, "/events", "TextLog:text")
+    assert texts == [(round((T0 + 10.5) * 1e9), ["uav2 low_trust opened (driver formation_error)"])]
+    assert rows(path, "/events", "TextLog:level")[0][1] == ["WARN"]
+
+
+def test_rerun_cli_verifies_the_file(saved):
+    path, _, _ = saved
+    if not RERUN.exists():
+        pytest.skip("rerun CLI not installed next to Python")
+    check = subprocess.run([RERUN, "rrd", "verify", path], capture_output=True, text=True, timeout=120)
+    assert check.returncode == 0, check.stderr
+
+
+def test_team_frame_lla_inverts_ned():
+    f = TeamFrame(ORIGIN)
+    for ned in [(0.0, 0.0, 0.0), (1234.5, -987.6, -40.0), (-3000.0, 2500.0, 10.0)]:
+        assert f.ned(*f.lla(*ned)) == pytest.approx(ned, abs=1e-6)
+
+
+def test_default_mode_needs_a_display():
+    assert sinks.default_mode({}) == "save"
+    assert sinks.default_mode({"DISPLAY": ":0"}) == ("spawn" if sinks.viewer_binary() else "save")
+
+
+def test_open_view_save_and_off(tmp_path, capsys):
+    assert sinks.open_view("off", tmp_path / "x.rrd") is None
+    session = sinks.open_view("save", tmp_path / "logs" / "run.rrd")
+    fly(session.view, robots=2, hops=3)
+    session.close()
+    err = capsys.readouterr().err
+    assert f"open it with: rerun {tmp_path / 'logs' / 'run.rrd'}" in err
+    assert {"/trust/uav1", "/trust/uav2"} <= {ch.entity_path for ch in chunks(tmp_path / "logs" / "run.rrd")}
+
+
+def test_open_view_spawn_without_display_saves(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    session = sinks.open_view("spawn", tmp_path / "run.rrd")  # must not start a viewer here
+    session.close()
+    assert "saving instead" in capsys.readouterr().err and session.child is None
+
+
+@pytest.mark.slow
+def test_serve_on_loopback(tmp_path, capsys):
+    if sinks.viewer_binary() is None:
+        pytest.skip("rerun CLI not installed")
+    session = sinks.open_view("serve", tmp_path / "run.rrd")
+    try:
+        line = capsys.readouterr().err
+        url = line.split("open ", 1)[1].split(" in a browser")[0]
+        assert url.startswith("http://127.0.0.1:")
+        page = urllib.request.urlopen(url, timeout=10).read(200)
+        assert b"<html" in page.lower() or b"<!doctype html" in page.lower()
+        fly(session.view, robots=2, hops=3)
+    finally:
+        session.close()
+    assert session.child.poll() is not None  # the server ended with the run
+    assert "/trust/uav1" in {ch.entity_path for ch in chunks(tmp_path / "run.rrd")}
+
+
+def test_rust_log_lines_are_off(tmp_path):
+    """Rust-side log lines (here: a viewer that is not there) would write over the prompt."""
+    code = ("import trust_monitor.views, rerun as rr\n"
+            "rec = rr.RecordingStream('t'); rec.connect_grpc('rerun+http://127.0.0.1:9/proxy')\n"
+            "rec.log('x', rr.TextLog('hi'))\n"
+            "rec.disconnect()\n")
+    env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    assert done.returncode == 0 and done.stderr == ""

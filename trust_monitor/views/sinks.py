@@ -1,0 +1,141 @@
+"""Where the Rerun view goes: `--rerun {spawn,serve,save,off}` and `--rrd FILE`.
+
+Every mode but `off` writes the .rrd file (so a run can always be looked at again):
+
+- `spawn` (default when $DISPLAY or $WAYLAND_DISPLAY is set and the `rerun` viewer is installed): starts
+  the native viewer, detached, its output discarded (it would break the terminal prompt), or connects
+  to one already listening on 9876; and saves the file.
+- `serve`: starts `rerun --serve-web --bind 127.0.0.1` (gRPC and the bundled web viewer, both on
+  loopback only), streams to it, prints the URL a browser opens, saves the file; the server ends with
+  the run. (The SDK's own `serve_web_viewer` binds every interface, hence the child process.)
+- `save` (default without a display): only the file; prints the command that opens it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+from pathlib import Path
+from typing import TextIO
+
+import trust_monitor.views  # noqa: F401  (RUST_LOG=off first)
+import rerun as rr
+
+from trust_monitor.views.rerun_view import RerunView, ViewConfig, default_blueprint
+
+MODES = ("spawn", "serve", "save", "off")
+VIEWER_PORT = 9876  # the native viewer's default gRPC port
+_START_S = 15.0  # how long a viewer or server child may take to listen
+
+
+def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rerun", choices=MODES, default=None,
+                        help="where the Rerun view goes: spawn the viewer, serve it on loopback for a browser, "
+                             "save the .rrd only, or off (default: spawn with a display and the viewer, else save)")
+    parser.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+                        help="the .rrd file written (default: beside the MCAP log, with its name)")
+
+
+def viewer_binary() -> str | None:
+    """The `rerun` viewer command: next to this Python (a venv), else on PATH."""
+    local = Path(sys.executable).parent / "rerun"
+    return str(local) if local.exists() else shutil.which("rerun")
+
+
+def default_mode(env: dict[str, str] | None = None) -> str:
+    env = os.environ if env is None else env
+    has_display = bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
+    return "spawn" if has_display and viewer_binary() is not None else "save"
+
+
+class ViewSession:
+    """A RerunView and the child process (viewer server) started for it; `close()` ends both."""
+
+    def __init__(self, view: RerunView, child: subprocess.Popen | None = None):
+        self.view = view
+        self.child = child
+
+    def close(self) -> None:
+        self.view.close()
+        if self.child is not None and self.child.poll() is None:
+            os.killpg(self.child.pid, signal.SIGTERM)  # its own process group: the viewer's children too
+            try:
+                self.child.wait(5.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.child.pid, signal.SIGKILL)
+                self.child.wait()
+
+
+def open_view(mode: str | None, rrd_path: str | Path, app_id: str = "trust-monitor", *,
+              config: ViewConfig = ViewConfig(), out: TextIO | None = None) -> ViewSession | None:
+    """Open the view for `mode` (None: the default), saving to `rrd_path`; prints one line saying where
+    it is. Returns None for `off`. Raises OSError (one-line message) when the file or the server cannot
+    be opened."""
+    mode = default_mode() if mode is None else mode
+    out = sys.stderr if out is None else out
+    if mode == "off":
+        return None
+    if mode not in MODES:
+        raise ValueError(f"--rerun must be one of {', '.join(MODES)}, not {mode!r}")
+    rrd_path = Path(rrd_path)
+    rrd_path.parent.mkdir(parents=True, exist_ok=True)
+    binary = viewer_binary()
+    if mode == "spawn" and (binary is None or not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))):
+        print("rerun: no display or no viewer here, saving instead", file=out)
+        mode = "save"
+    if mode == "serve" and binary is None:
+        raise OSError("--rerun serve needs the `rerun` command (from rerun-sdk), which is not installed")
+    rec = rr.RecordingStream(app_id)
+    child = None
+    sinks: list = [rr.FileSink(rrd_path)]
+    if mode == "spawn":
+        if not _listening(VIEWER_PORT):
+            _start([binary, "--port", str(VIEWER_PORT)], VIEWER_PORT, detach=True)  # outlives the run
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy"))
+        where = f"rerun: streaming to the viewer; also saving {rrd_path}"
+    elif mode == "serve":
+        grpc_port, web_port = _free_port(), _free_port()
+        child = _start([binary, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                        "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"], web_port)
+        url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        sinks.append(rr.GrpcSink(url))
+        where = (f"rerun: open http://127.0.0.1:{web_port}/?url={urllib.parse.quote(url, safe='')} in a browser; "
+                 f"also saving {rrd_path}")
+    else:
+        where = f"rerun: saving {rrd_path}; open it with: rerun {rrd_path}"
+    rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+    print(where, file=out, flush=True)
+    return ViewSession(RerunView(rec, config, blueprint=None), child)  # blueprint: sent by set_sinks
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _start(cmd: list[str], port: int, detach: bool = False) -> subprocess.Popen:
+    """Start a viewer/server child in its own session, output discarded, and wait until it listens."""
+    env = dict(os.environ, RUST_LOG="off")
+    child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             env=env, start_new_session=True)
+    deadline = time.monotonic() + _START_S
+    while not _listening(port):
+        if child.poll() is not None or time.monotonic() > deadline:
+            if child.poll() is None and not detach:
+                os.killpg(child.pid, signal.SIGTERM)
+            raise OSError(f"{Path(cmd[0]).name} did not start listening on 127.0.0.1:{port}")
+        time.sleep(0.1)
+    return child
