@@ -8,6 +8,10 @@ DELETE, so the file only grows.
 Each record says which window(s) it is about (:class:`WindowRef`: source log, robot, window start/end,
 the feature values shown), which model version asked, when, and who answered. The store reads back
 into the arrays :class:`trust_monitor.model.STLModel` trains on.
+
+Withdrawing a record (the operator's ``undo``) appends a *retraction* naming it
+(:meth:`FeedbackStore.retract`); every reader leaves retracted records out, so the file still only grows
+and its history (what was said, and withdrawn, when) stays.
 """
 from __future__ import annotations
 
@@ -40,7 +44,19 @@ CREATE TRIGGER IF NOT EXISTS feedback_no_update BEFORE UPDATE ON feedback
     BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
 CREATE TRIGGER IF NOT EXISTS feedback_no_delete BEFORE DELETE ON feedback
     BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
+-- an operator's `undo`: the record stays, a retraction names it, and the readers leave it out
+CREATE TABLE IF NOT EXISTS retraction (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    recorded_at REAL NOT NULL,
+    who TEXT NOT NULL,
+    retracts INTEGER NOT NULL UNIQUE REFERENCES feedback (id)
+);
+CREATE TRIGGER IF NOT EXISTS retraction_no_update BEFORE UPDATE ON retraction
+    BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
+CREATE TRIGGER IF NOT EXISTS retraction_no_delete BEFORE DELETE ON retraction
+    BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
 """
+_IN_FORCE = "id NOT IN (SELECT retracts FROM retraction)"
 
 
 @dataclass(frozen=True)
@@ -129,20 +145,38 @@ class FeedbackStore:
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?)", values)
             return int(cur.lastrowid)
 
-    def __len__(self) -> int:
+    def retract(self, feedback_id: int, who: str, recorded_at: float | None = None) -> int:
+        """Withdraw record `feedback_id` (durably, as `append`); returns the retraction's id. ValueError
+        if there is no such record or it is already withdrawn."""
         with self._lock:
-            return int(self._db.execute("SELECT COUNT(*) FROM feedback").fetchone()[0])
+            if self._db.execute("SELECT 1 FROM feedback WHERE id = ?", (feedback_id,)).fetchone() is None:
+                raise ValueError(f"no feedback record {feedback_id} to withdraw")
+            try:
+                cur = self._db.execute("INSERT INTO retraction (recorded_at, who, retracts) VALUES (?, ?, ?)",
+                                       (time.time() if recorded_at is None else recorded_at, who, feedback_id))
+            except sqlite3.IntegrityError:
+                raise ValueError(f"feedback record {feedback_id} is already withdrawn") from None
+            return int(cur.lastrowid)
+
+    def retracted(self) -> set[int]:
+        """Ids of the withdrawn records."""
+        return {r for (r,) in self._select("SELECT retracts FROM retraction")}
+
+    def __len__(self) -> int:
+        """Records in force (appended and not withdrawn)."""
+        with self._lock:
+            return int(self._db.execute(f"SELECT COUNT(*) FROM feedback WHERE {_IN_FORCE}").fetchone()[0])
 
     def ratings(self) -> list[Rating]:
-        """All ratings, oldest first."""
+        """All ratings in force, oldest first."""
         rows = self._select("SELECT recorded_at, who, model_version, level, p FROM feedback "
-                            "WHERE kind = 'rating' ORDER BY id")
+                            f"WHERE kind = 'rating' AND {_IN_FORCE} ORDER BY id")
         return [Rating(WindowRef.from_json(p), level, who, version, at) for at, who, version, level, p in rows]
 
     def preferences(self) -> list[Preference]:
-        """All preferences, oldest first."""
+        """All preferences in force, oldest first."""
         rows = self._select("SELECT recorded_at, who, model_version, prefer_p, p, q FROM feedback "
-                            "WHERE kind = 'preference' ORDER BY id")
+                            f"WHERE kind = 'preference' AND {_IN_FORCE} ORDER BY id")
         return [Preference(WindowRef.from_json(p), WindowRef.from_json(q), bool(pp), who, version, at)
                 for at, who, version, pp, p, q in rows]
 

@@ -1,0 +1,511 @@
+"""The operator's console: commands against a live `Monitor`, feedback to the store and the log.
+
+`Console` is the logic (one command in, the lines to show out; announcements of new escalations and
+questions); `run_operator` is the entry point `live` calls: an interactive prompt (prompt_toolkit,
+background lines printed above the line being typed, a status toolbar kept current) or scripted input
+(`--script FILE`, then stdin when it is not a terminal), until `stop` is set.
+
+Feedback is durable before it is acknowledged: a rating, preference or answer is appended to the
+`FeedbackStore` (on disk when `append` returns) and written to `/operator/feedback` through `write`,
+then the prompt says so. Guidance and escalation commands are written there too, with their outcome.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, TextIO
+
+from prompt_toolkit import PromptSession
+from prompt_toolkit.completion import Completer, Completion
+from prompt_toolkit.patch_stdout import patch_stdout
+
+from trust_monitor.feedback import FeedbackStore, Preference, Rating, WindowRef
+from trust_monitor.levels import key_to_level
+from trust_monitor.operator import commands as cmds
+from trust_monitor.operator.commands import Command, CommandError
+from trust_monitor.operator.monitor import Monitor, Snapshot
+
+FEEDBACK_TOPIC = "/operator/feedback"
+DEFAULT_FEEDBACK = Path("logs/feedback.sqlite")
+STATUS_ROBOTS = 12  # robots listed in the status (escalated first, then lowest trust)
+SCRIPT_WAIT_S = 60.0
+# /operator/feedback's JSON schema (its messages differ by kind): register it with the recorder
+# (`Recorder.add_topic(FEEDBACK_TOPIC, FEEDBACK_SCHEMA)`) before the first message.
+_NUM, _INT = {"type": ["number", "null"]}, {"type": ["integer", "null"]}
+FEEDBACK_SCHEMA = {
+    "type": "object", "title": "operator feedback",
+    "properties": {
+        "kind": {"enum": ["rating", "preference", "answer", "command", "retraction"]},
+        "sysid": _INT, "sysids": {"type": "array", "items": {"type": "integer"}}, "key": _INT, "level": _NUM,
+        "preferred": _INT, "window": {"type": "array", "items": {"type": "number"}},
+        "windows": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "features": {"type": ["object", "array"]}, "model": {"type": "string"},
+        "source": {"enum": ["prompt", "script"]}, "t": _NUM, "who": {"type": "string"},
+        "question": _INT, "feedback_id": _INT, "retracts": _INT, "retracted_kind": {"type": "string"},
+        "action": {"type": "string"}, "outcome": {"type": "string"}, "result": {"type": ["string", "null"]},
+        "mode": {"type": ["string", "null"]}, "escalation": _INT,
+    },
+    "required": ["kind", "source", "t"],
+}  # a scripted command waits this long (wall) for the robot it names to be scored
+
+
+def add_operator_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--feedback", type=Path, default=DEFAULT_FEEDBACK, metavar="FILE",
+                        help=f"the feedback store ratings and answers go to (default {DEFAULT_FEEDBACK})")
+    parser.add_argument("--script", type=Path, default=None, metavar="FILE",
+                        help="operator commands to run, one a line (then stdin, when it is not a terminal)")
+    parser.add_argument("--no-prompt", action="store_true", help="no operator input: monitor only")
+
+
+def clock_text(t: float | None) -> str:
+    return "--:--:--" if t is None else datetime.fromtimestamp(t, timezone.utc).strftime("%H:%M:%S")
+
+
+def _trust_text(rec: dict | None) -> str:
+    if rec is None or rec.get("trust") is None:
+        return "  --  "
+    return f"{rec['trust']:+.2f} ({int(round((rec['level'] + 1) * 2)) + 1}/5)"
+
+
+def robot_line(r) -> str:
+    """A compact line: uav3  -0.62 (2/5)  flying  Mission  link ok 0.0%  bat 76%."""
+    rec = r.record
+    link = "LOST" if r.link_stale else "ok"
+    bat = "" if r.battery is None else f"  bat {100 * r.battery:.0f}%"
+    state = rec.get("state", "?") if rec else "no_data"
+    return f"uav{r.sysid:<3d} {_trust_text(rec):>12}  {state:<9} {r.mode or '?':<10} link {link} {r.loss_pct:.1f}%{bat}"
+
+
+def escalation_line(e: dict, now: float | None) -> str:
+    how_long = "" if now is None or e.get("opened_t") is None else f" for {max(0.0, now - e['opened_t']):.0f} s"
+    driver = f", driven by {e['driver']}" if e.get("driver") else ""
+    trust = "" if e.get("trust") is None else f", trust {e['trust']:+.2f}"
+    return f"! uav{e['sysid']} {e['reason']}{how_long}{driver}{trust}"
+
+
+def question_line(q: dict) -> str:
+    if q["kind"] == "prefer":
+        a, b = q["sysids"][:2]
+        return f"Q{q['id']}: which did you trust more, uav{a} or uav{b}? (answer {q['id']} 1|2)"
+    return f"Q{q['id']}: rate uav{q['sysids'][0]}'s last 10 s (1-5) (answer {q['id']} K)"
+
+
+def status_lines(snap: Snapshot, max_robots: int = STATUS_ROBOTS) -> list[str]:
+    """Open escalations first, then the robots (escalated first, then by trust, lowest first)."""
+    out = [f"team time {clock_text(snap.team_time)} UTC, {len(snap.robots)} robots, "
+           f"{len(snap.escalations)} escalated, {len(snap.questions)} questions open"]
+    out += [escalation_line(e, snap.team_time) for e in snap.escalations]
+    escalated = {e["sysid"] for e in snap.escalations}
+
+    def order(r) -> tuple:
+        trust = r.record.get("trust") if r.record else None
+        return (r.sysid not in escalated, trust is None, trust if trust is not None else 0.0, r.sysid)
+
+    robots = sorted(snap.robots, key=order)
+    out += [robot_line(r) for r in robots[:max_robots]]
+    if len(robots) > max_robots:
+        out.append(f"... {len(robots) - max_robots} more (status shows them in this order)")
+    return out + [question_line(q) for q in snap.questions]
+
+
+@dataclass
+class _Given:
+    """A stored answer this session could still withdraw with `undo`."""
+
+    feedback_id: int
+    text: str
+    obj: dict
+
+
+class Console:
+    """The operator's commands against `monitor`; feedback to `store` and `write(topic, obj)`.
+
+    `on_event(team_time, text, level)` (e.g. RerunView.on_event) gets operator actions, vehicle answers
+    and the announcements. `who` names the operator in the store. Thread-safe."""
+
+    def __init__(self, monitor: Monitor, store: FeedbackStore, write: Callable[[str, dict], Any], *,
+                 who: str = "operator", on_event: Callable[[float | None, str, str], Any] | None = None):
+        self.monitor = monitor
+        self.store = store
+        self.write = write
+        self.who = who
+        self.on_event = on_event
+        self.quit_requested = False
+        self._given: list[_Given] = []
+        self._seen_escalations: dict[int, dict] = {}
+        self._seen_questions: dict[int, dict] = {}
+        self._answered: set[int] = set()
+        self._lock = threading.Lock()  # one command at a time
+        self._poll_lock = threading.Lock()  # announcements (not held while a command waits for a vehicle)
+
+    # ---------------------------------------------------------------- commands
+
+    def execute(self, line: str, source: str = "prompt") -> list[str]:
+        """Run one line; returns the lines to show (one line for a bad command)."""
+        try:
+            c = cmds.parse(line)
+        except CommandError as err:
+            return [f"? {err}"]
+        if c is None:
+            return []
+        with self._lock:
+            try:
+                return getattr(self, f"_do_{c.name}")(c, source)
+            except CommandError as err:
+                return [f"? {err}"]
+
+    def _do_help(self, c: Command, source: str) -> list[str]:
+        return cmds.HELP.splitlines()
+
+    def _do_quit(self, c: Command, source: str) -> list[str]:
+        self.quit_requested = True
+        return ["quitting: the monitor stops"]
+
+    def _do_status(self, c: Command, source: str) -> list[str]:
+        return status_lines(self.monitor.snapshot(), max_robots=10_000)
+
+    def _do_sleep(self, c: Command, source: str) -> list[str]:
+        raise CommandError("sleep is for scripts")  # the script runner handles it before execute
+
+    def _window(self, sysid: int) -> tuple[WindowRef, str]:
+        w = self.monitor.last_window(sysid)
+        if w is None:
+            raise CommandError(f"uav{sysid} has no scored window yet")
+        return WindowRef(w.source, sysid, float(w.t_start), float(w.t_end), dict(w.features)), w.model
+
+    def _do_rate(self, c: Command, source: str) -> list[str]:
+        ref, model = self._window(c.sysid)
+        level = key_to_level(c.key)
+        obj = {"kind": "rating", "sysid": c.sysid, "key": c.key, "level": level, "window": [ref.t_start, ref.t_end],
+               "features": ref.features, "model": model}
+        fid = self._store(Rating(ref, level, self.who, model), obj, source)
+        return [self._ack(f"rated uav{c.sysid} {c.key}/5 for {clock_text(ref.t_start)}-{clock_text(ref.t_end)}",
+                          fid, obj)]
+
+    def _do_prefer(self, c: Command, source: str) -> list[str]:
+        (p, model), (q, _) = self._window(c.sysid), self._window(c.other)
+        obj = {"kind": "preference", "sysids": [c.sysid, c.other], "preferred": c.sysid,
+               "window": [p.t_start, p.t_end], "windows": [[p.t_start, p.t_end], [q.t_start, q.t_end]],
+               "features": [p.features, q.features], "model": model}
+        fid = self._store(Preference(p, q, True, self.who, model), obj, source)
+        return [self._ack(f"uav{c.sysid}'s last 10 s over uav{c.other}'s", fid, obj)]
+
+    def _do_answer(self, c: Command, source: str) -> list[str]:
+        q = self.monitor.question(c.qid)
+        if q is None:
+            raise CommandError(f"no open question Q{c.qid} (answered, expired or never asked)")
+        model = q.get("model") or self._model_of(q["sysids"][0])
+        t0, t1 = (float(x) for x in q["window"])
+        src = q.get("source") or self._source_of(q["sysids"][0])
+        base = {"kind": "answer", "question": c.qid, "window": [t0, t1], "features": q["features"], "model": model}
+        if q["kind"] == "rate":
+            if c.key is None:
+                raise CommandError(f"Q{c.qid} is a rate question: answer {c.qid} K with K = 1..5")
+            sysid = q["sysids"][0]
+            ref = WindowRef(src, sysid, t0, t1, dict(q["features"]))
+            obj = {**base, "sysid": sysid, "key": c.key, "level": key_to_level(c.key)}
+            fid = self._store(Rating(ref, obj["level"], self.who, model), obj, source)
+            text = f"Q{c.qid}: rated uav{sysid} {c.key}/5"
+        else:
+            a, b = q["sysids"][:2]
+            if c.pick is not None:
+                pick = c.pick
+            elif c.key in (1, 2):
+                pick = (a, b)[c.key - 1]
+            else:
+                pick = None
+            if pick not in (a, b):
+                raise CommandError(f"Q{c.qid} asks uav{a} or uav{b}: answer {c.qid} 1, 2, uav{a} or uav{b}")
+            refs = {s: WindowRef(src, s, t0, t1, dict(f)) for s, f in zip((a, b), q["features"])}
+            other = b if pick == a else a
+            obj = {**base, "sysids": [a, b], "preferred": pick}
+            fid = self._store(Preference(refs[pick], refs[other], True, self.who, model), obj, source)
+            text = f"Q{c.qid}: uav{pick} over uav{other}"
+        self._answered.add(c.qid)
+        self.monitor.answered(c.qid)
+        return [self._ack(text, fid, obj)]
+
+    def _do_undo(self, c: Command, source: str) -> list[str]:
+        if not self._given:
+            raise CommandError("nothing to undo in this session")
+        g = self._given.pop()
+        rid = self.store.retract(g.feedback_id, self.who)
+        obj = {"kind": "retraction", "retracts": g.feedback_id, "retracted_kind": g.obj["kind"],
+               "source": source, "t": self.monitor.snapshot().team_time}
+        self.write(FEEDBACK_TOPIC, obj)
+        self._event(f"operator withdrew: {g.text}", "info")
+        return [f"withdrawn: {g.text} [#{g.feedback_id}, retraction #{rid}]"]
+
+    def _guidance(self, c: Command, source: str) -> list[str]:
+        self._event(f"operator: {c.name} uav{c.sysid}", "info")
+        out = self.monitor.guide(c.sysid, c.name)
+        mode = f", mode {out.mode}" if out.mode else ""
+        why = f" ({out.result})" if out.result and out.outcome != "accepted" else ""
+        text = f"uav{c.sysid} {c.name}: {out.outcome.replace('_', ' ')}{why}{mode}"
+        self._command_record(c, source, out.outcome, result=out.result, mode=out.mode)
+        self._event(text, "info" if out.outcome == "accepted" else "warn")
+        return [text]
+
+    _do_hold = _do_rtl = _do_land = _do_resume = _guidance
+
+    def _do_ack(self, c: Command, source: str) -> list[str]:
+        e = self.monitor.ack(c.sysid)
+        self._command_record(c, source, "done" if e else "none_open", escalation=e and e.get("id"))
+        if e is None:
+            return [f"uav{c.sysid} has no open escalation"]
+        self._event(f"operator acknowledged uav{c.sysid} {e['reason']}", "info")
+        return [f"acknowledged: uav{c.sysid} {e['reason']} (still open; resolve {c.sysid} closes it)"]
+
+    def _do_resolve(self, c: Command, source: str) -> list[str]:
+        e = self.monitor.resolve(c.sysid)
+        self._command_record(c, source, "done" if e else "none_open", escalation=e and e.get("id"))
+        if e is None:
+            return [f"uav{c.sysid} has no open escalation"]
+        with self._poll_lock:  # closed by the operator: no "closed" line later
+            self._seen_escalations.pop(e.get("id"), None)
+        self._event(f"operator resolved uav{c.sysid} {e['reason']}", "info")
+        return [f"resolved: uav{c.sysid} {e['reason']}"]
+
+    def _do_why(self, c: Command, source: str) -> list[str]:
+        ex = self.monitor.why(c.sysid)
+        if ex is None:
+            return [f"uav{c.sysid} has not been scored yet"]
+        r = ex.record
+        band = "" if r.get("lower") is None else f" band [{r['lower']:+.2f}, {r['upper']:+.2f}]"
+        out = [f"uav{c.sysid} trust {_trust_text(r).strip()}{band}, {r.get('state')}, model {r.get('model')}"]
+        feats = r.get("features") or {}
+        out.append("  features: " + ", ".join(
+            f"{k} {v:.3g}{' <- driver' if k == ex.driver else ''}" for k, v in feats.items()))
+        for i, n in enumerate(ex.neighbours, 1):
+            f = ", ".join(f"{k} {v:.3g}" for k, v in n.features.items())
+            out.append(f"  labelled #{i}: level {n.level:+.1f} at distance {n.distance:.2f}: {f}"
+                       + (f" ({n.source})" if n.source else ""))
+        if not ex.neighbours:
+            out.append("  no labelled examples near it")
+        return out
+
+    # ---------------------------------------------------------------- feedback plumbing
+
+    def _store(self, record: Rating | Preference, obj: dict, source: str) -> int:
+        """Durable first (store, then the log), then acknowledged by the caller."""
+        fid = self.store.append(record)
+        obj.update(source=source, t=self.monitor.snapshot().team_time, feedback_id=fid, who=self.who)
+        self.write(FEEDBACK_TOPIC, obj)
+        self.monitor.on_feedback(obj)
+        return fid
+
+    def _ack(self, text: str, fid: int, obj: dict) -> str:
+        self._given.append(_Given(fid, text, obj))
+        self._event(f"operator: {text}", "info")
+        return f"stored: {text} [#{fid}]"
+
+    def _command_record(self, c: Command, source: str, outcome: str, **extra: Any) -> None:
+        self.write(FEEDBACK_TOPIC, {"kind": "command", "action": c.name, "sysid": c.sysid, "outcome": outcome,
+                                    "source": source, "t": self.monitor.snapshot().team_time, "who": self.who,
+                                    **extra})
+
+    def _model_of(self, sysid: int) -> str:
+        w = self.monitor.last_window(sysid)
+        return w.model if w is not None else "unknown"
+
+    def _source_of(self, sysid: int) -> str:
+        w = self.monitor.last_window(sysid)
+        return w.source if w is not None else "live"
+
+    def _event(self, text: str, level: str) -> None:
+        if self.on_event is not None:
+            self.on_event(None, text, level)
+
+    # ---------------------------------------------------------------- announcements
+
+    def poll(self) -> list[str]:
+        """Lines announcing what changed since the last poll: new and closed escalations, new and
+        expired questions."""
+        snap = self.monitor.snapshot()
+        out = []
+        with self._poll_lock:
+            now_e = {e["id"]: e for e in snap.escalations}
+            for eid, e in now_e.items():
+                if eid not in self._seen_escalations:
+                    out.append(f"ESCALATION {escalation_line(e, snap.team_time)[2:]}: hold {e['sysid']} | "
+                               f"why {e['sysid']} | ack {e['sysid']} | resolve {e['sysid']}")
+            for eid, e in self._seen_escalations.items():
+                if eid not in now_e:
+                    out.append(f"closed: uav{e['sysid']} {e['reason']}")
+            self._seen_escalations = now_e
+            now_q = {q["id"]: q for q in snap.questions}
+            out += [question_line(q) for qid, q in now_q.items() if qid not in self._seen_questions]
+            out += [f"Q{qid} expired unanswered" for qid in self._seen_questions
+                    if qid not in now_q and qid not in self._answered]
+            self._seen_questions = now_q
+            self._answered &= set(now_q)  # bounded: only the open ones matter
+        for line in out:
+            self._event(line, "warn" if line.startswith("ESCALATION") else "info")
+        return out
+
+
+# ---------------------------------------------------------------- running it
+
+
+def run_operator(monitor: Monitor, store: FeedbackStore, write: Callable[[str, dict], Any], *,
+                 interactive: bool, script: Path | None, stop: threading.Event,
+                 on_event: Callable[[float | None, str, str], Any] | None = None, who: str = "operator",
+                 status_s: float = 10.0, out: TextIO | None = None) -> Console:
+    """Run the operator's side until `stop` is set (or `quit`, which sets it); returns the Console.
+
+    - `interactive` (stdin is a terminal and no --no-prompt): the prompt, with completion and a status
+      toolbar; `--script` lines run first. Ctrl-C or Ctrl-D at the prompt = quit (sets `stop`).
+    - else: `script` lines, then stdin's when it is not a terminal, source `script`; the end of that
+      input ends input only, and the status is printed every `status_s` until `stop`.
+    `live` calls it in its main thread (or any thread) beside its ingest thread; SIGTERM there should
+    set `stop`, which ends this within half a second."""
+    console = Console(monitor, store, write, who=who, on_event=on_event)
+    out = sys.stdout if out is None else out
+    try:
+        if interactive:
+            asyncio.run(_interactive(console, script, stop))
+        else:
+            _scripted(console, script, stop, status_s, out, read_stdin=not sys.stdin.isatty())
+    finally:
+        if console.quit_requested:
+            stop.set()
+    return console
+
+
+def _say(out: TextIO, lines: Iterable[str]) -> None:
+    for line in lines:
+        print(line, file=out, flush=True)
+
+
+def _script_lines(script: Path | None, read_stdin: bool) -> Iterable[str]:
+    if script is not None:
+        with open(script, encoding="utf-8") as f:
+            yield from f
+    if read_stdin:
+        yield from sys.stdin
+
+
+def _script_line(console: Console, line: str, stop: threading.Event) -> list[str]:
+    """One script line: echoed, `sleep S` waited out, a command that names robots run once they have a
+    scored window (at most SCRIPT_WAIT_S later: a pipe's commands come before the team is up)."""
+    line = line.rstrip("\n")
+    try:
+        c = cmds.parse(line)
+    except CommandError as err:
+        return [f"> {line.strip()}", f"? {err}"]
+    if c is None:
+        return []
+    if c.name == "sleep":
+        stop.wait(c.seconds)
+        return [f"> {line.strip()}"]
+    deadline = time.monotonic() + SCRIPT_WAIT_S
+    robots = [s for s in (c.sysid, c.other) if s is not None]
+    while robots and not stop.is_set() and time.monotonic() < deadline:
+        if all(console.monitor.last_window(s) is not None for s in robots):
+            break
+        stop.wait(0.2)
+    return [f"> {line.strip()}", *console.execute(line, "script")]
+
+
+def _scripted(console: Console, script: Path | None, stop: threading.Event, status_s: float, out: TextIO,
+              read_stdin: bool) -> None:
+    """Lines run one after the other on a worker thread; this thread announces and prints the status."""
+    replies: queue.Queue[list[str]] = queue.Queue()
+
+    def worker() -> None:
+        try:
+            for line in _script_lines(script, read_stdin):
+                if stop.is_set():
+                    return
+                replies.put(_script_line(console, line, stop))
+                if console.quit_requested:
+                    stop.set()
+                    return
+        except (OSError, UnicodeDecodeError) as err:
+            replies.put([f"? cannot read the operator input: {err}"])
+        replies.put(["input ended; monitoring goes on"])
+
+    if script is not None or read_stdin:
+        threading.Thread(target=worker, name="operator-input", daemon=True).start()
+    next_status = time.monotonic() + status_s
+    while not stop.is_set():
+        _say(out, console.poll())
+        while not replies.empty():
+            _say(out, replies.get())
+        if time.monotonic() >= next_status:
+            _say(out, status_lines(console.monitor.snapshot()))
+            next_status = time.monotonic() + status_s
+        stop.wait(0.2)
+    _say(out, console.poll())
+    while not replies.empty():
+        _say(out, replies.get())
+
+
+class RobotCompleter(Completer):
+    """Command words first, then robots (uavN) or open questions, from the monitor's snapshot."""
+
+    def __init__(self, monitor: Monitor):
+        self.monitor = monitor
+
+    def get_completions(self, document, complete_event):
+        text = document.text_before_cursor
+        words = text.split() + ([""] if text.endswith(" ") or not text else [])
+        if len(words) <= 1:
+            options = cmds.COMMAND_WORDS
+        elif words[0].lower() == "answer" and len(words) == 2:
+            options = [str(q["id"]) for q in self.monitor.snapshot().questions]
+        elif words[0].lower() in cmds.NO_ARGS + ("sleep",):
+            options = []
+        else:
+            options = [f"uav{r.sysid}" for r in self.monitor.snapshot().robots]
+        prefix = words[-1]
+        for o in options:
+            if o.lower().startswith(prefix.lower()):
+                yield Completion(o, start_position=-len(prefix))
+
+
+async def _interactive(console: Console, script: Path | None, stop: threading.Event) -> None:
+    def toolbar() -> str:
+        lines = status_lines(console.monitor.snapshot(), max_robots=8)
+        return "\n".join(lines[:14])
+
+    session: PromptSession = PromptSession(completer=RobotCompleter(console.monitor),
+                                           bottom_toolbar=toolbar, refresh_interval=1.0)
+
+    async def background() -> None:
+        while not stop.is_set():
+            for line in console.poll():
+                print(line, flush=True)
+            await asyncio.sleep(0.25)
+        if session.app.is_running:
+            session.app.exit(exception=EOFError())
+
+    with patch_stdout(raw=True):
+        task = asyncio.create_task(background())
+        try:
+            if script is not None:
+                for line in _script_lines(script, read_stdin=False):
+                    if stop.is_set():
+                        break
+                    for reply in await asyncio.to_thread(_script_line, console, line, stop):
+                        print(reply)
+            print("type help for the commands; Ctrl-C or quit ends the monitor")
+            while not stop.is_set() and not console.quit_requested:
+                try:
+                    line = await session.prompt_async("trust> ")
+                except (KeyboardInterrupt, EOFError):
+                    if not stop.is_set():
+                        console.quit_requested = True
+                    break
+                for reply in await asyncio.to_thread(console.execute, line, "prompt"):
+                    print(reply)
+        finally:
+            task.cancel()
