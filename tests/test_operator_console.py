@@ -258,7 +258,9 @@ def test_interactive_prompt_survives_background_prints(files):
             input=inp, output=Vt100_Output(screen, lambda: Size(rows=40, columns=120), term="xterm")):
 
         def operator_and_noise():
-            time.sleep(0.8)
+            time.sleep(0.5)
+            inp.send_text("\x1b[1;1R")  # the terminal's cursor position report: the toolbar needs it
+            time.sleep(0.3)
             inp.send_text("rate 3")
             for i in range(30):
                 print(f"telemetry line {i}")
@@ -284,7 +286,9 @@ def test_interactive_prompt_survives_background_prints(files):
     assert m.guided == [(5, "hold")]
     text = screen.getvalue()
     assert "telemetry line 29" in text and "ESCALATION uav5 low_trust" in text
+    assert text.index("telemetry line 29") < text.rindex("trust> rate 3")  # printed above, line redrawn
     assert "stored: rated uav3 4/5" in text
+    assert "team time 08:01:40 UTC, 6 robots" in text  # the status toolbar (its later redraws are diffs)
 
 
 def test_interactive_prompt_ends_when_stop_is_set(files):
