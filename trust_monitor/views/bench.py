@@ -8,7 +8,8 @@
 2. **CPU**: `--robots` robots at 1x for `--seconds` wall seconds: states updated at 10 Hz, one hop of
    trust records per second. The same loop runs twice, interleaved `--repeats` times, without a view
    and with one saving to a temporary .rrd; Rerun's share of a core = (process CPU with − without) /
-   wall time (process CPU counts Rerun's own threads). Prints the median.
+   wall time (process CPU counts Rerun's own threads), in the steady state (start-up and the final
+   footer excluded). Prints the median.
 """
 from __future__ import annotations
 
@@ -79,13 +80,17 @@ def size_per_hour(robots: int, hours: float, paced_1x: bool, out: Path) -> tuple
 
 
 def cpu_run(robots: int, seconds: float, with_view: bool, out: Path) -> float:
-    """Process CPU seconds over `seconds` of a 1x feed loop (10 Hz states, 1 Hz hops)."""
+    """Process CPU seconds over `seconds` of a 1x feed loop (10 Hz states, 1 Hz hops), in the steady
+    state: the view is opened and fed its first hop (Rerun's one-off start-up) before the clock starts,
+    and closed after it stops."""
     team = SyntheticTeam(robots)
     view = None
     if with_view:
         rec = rr.RecordingStream("trust-monitor-bench")
         rec.save(out)
         view = RerunView(rec)
+        team.move(-1.0)
+        view.on_hop(T0 - 1.0, team.records(-1.0), team.states)
     start_wall, start_cpu = time.monotonic(), time.process_time()
     tick = 0
     while True:
@@ -102,9 +107,10 @@ def cpu_run(robots: int, seconds: float, with_view: bool, out: Path) -> float:
         elif tick % 10 == 0:
             team.records(t)  # the records cost the scorer, not Rerun: built in both arms
         tick += 1
+    used = time.process_time() - start_cpu
     if view is not None:
         view.close()
-    return time.process_time() - start_cpu
+    return used
 
 
 def main(argv: list[str] | None = None) -> int:

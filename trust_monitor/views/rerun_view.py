@@ -22,7 +22,8 @@ and only components that are never logged timed: a static component would hide t
 
 **Cost.** Rows are buffered per entity and sent with `send_columns`, one chunk per entity per send,
 every `flush_s` wall seconds (or `flush_hops` hops, whichever first; a replay at full speed sends a
-chunk per 30 hops). A chunk costs about 1.2 kB of file and ~0.6 kB of footer index in memory, so sends,
+chunk per 30 hops); a team large enough to exceed `max_chunks_per_s` is sent less often (100 robots:
+every 6.7 s). A chunk costs about 1.2 kB of file and ~0.6 kB of footer index in memory, so sends,
 not rows, set the size of a file: see trust_monitor/OPERATOR.md for the measured figures.
 
 Not thread-safe by accident: one lock serialises the feeding calls, so the scorer (`on_hop`) and the
@@ -34,11 +35,13 @@ import math
 import threading
 import time
 from collections import deque
+from itertools import accumulate
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 import trust_monitor.views  # noqa: F401  (RUST_LOG=off before rerun is imported)
 import rerun as rr
@@ -123,8 +126,9 @@ def default_blueprint(map_zoom: float = 16.0) -> rrb.Blueprint:
 class ViewConfig:
     trail_s: float = 60.0  # team time of trail shown behind each robot
     trail_step_s: float = 2.0  # one trail point per this much team time
-    flush_s: float = 2.0  # wall seconds between sends (the live view lags by at most this)
+    flush_s: float = 2.0  # wall seconds between sends (the live view lags by about this)
     flush_hops: int = 30  # and at most this many hops buffered (replays, speed-ups)
+    max_chunks_per_s: float = 60.0  # large teams send less often: file and footer index stay bounded
     band: bool = True  # draw each robot's uncertainty band
 
 
@@ -132,13 +136,14 @@ def _finite(*values: float) -> bool:
     return all(v is not None and math.isfinite(v) for v in values)
 
 
-def _strips(points: Sequence[tuple], colours: Sequence[int]) -> tuple[list[list[tuple]], list[int]]:
-    """A polyline with a colour per point -> strips of one colour each, joined end to start."""
+def _strips(points: Sequence[tuple], colours: Sequence[int]) -> tuple[list[np.ndarray], list[int]]:
+    """A polyline with a colour per point -> strips ((p, k) arrays) of one colour each, joined end to
+    start, and their colours."""
     strips, out_colours = [], []
     start = 0
     for i in range(1, len(points)):
         if colours[i] != colours[start] or i == len(points) - 1:
-            strips.append(list(points[start:i + 1]))
+            strips.append(np.array(points[start:i + 1], dtype=np.float64))
             out_colours.append(colours[start])
             start = i
     return strips, out_colours
@@ -161,7 +166,8 @@ class _Rows:
             self.cols.setdefault(name, []).append(v)
 
     def indexes(self) -> list:
-        return [rr.TimeColumn(TIME, timestamp=np.asarray(self.t)), rr.TimeColumn(STEP, sequence=self.step)]
+        ns = [round(t * 1e9) for t in self.t]
+        return [_Index(TIME, pa.array(ns, pa.timestamp("ns"))), _Index(STEP, pa.array(self.step, pa.int64()))]
 
     def clear(self) -> None:
         self.t.clear()
@@ -169,12 +175,83 @@ class _Rows:
         self.cols.clear()
 
 
-def _lengths(rows: list[list]) -> list[int]:
-    return [len(r) for r in rows]
+# ---------------------------------------------------------------- arrow columns
+# `send_columns` takes any index with timeline_name()/as_arrow_array() and any column with
+# component_descriptor()/as_arrow_array(). Building the arrow arrays from numpy here costs a tenth of
+# the archetypes' `.columns()` conversions, which dominated the view's CPU with 100 robots.
+
+class _Index:
+    __slots__ = ("name", "array")
+
+    def __init__(self, name: str, array: pa.Array):
+        self.name, self.array = name, array
+
+    def timeline_name(self) -> str:
+        return self.name
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
 
 
-def _flat(rows: list[list]) -> list:
-    return [x for r in rows for x in r]
+class _Column:
+    __slots__ = ("descriptor", "array")
+
+    def __init__(self, descriptor: Any, array: pa.Array):
+        self.descriptor, self.array = descriptor, array
+
+    def component_descriptor(self) -> Any:
+        return self.descriptor
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _component_types() -> dict[str, tuple[Any, pa.DataType]]:
+    """Descriptor and arrow type of each component the view sends, as rerun's own conversion makes them."""
+    z = _u32([0])
+    cols = [*rr.GeoPoints.columns(positions=np.zeros((1, 2)), colors=z),
+            *rr.GeoLineStrings.columns(line_strings=[np.zeros((2, 2))], colors=z),
+            *rr.Points3D.columns(positions=np.zeros((1, 3)), colors=z),
+            *rr.LineStrips3D.columns(strips=[np.zeros((2, 3))], colors=z),
+            *rr.Scalars.columns(scalars=[0.0])]
+    return {str(c.component_descriptor()): (c.component_descriptor(), c.as_arrow_array().type) for c in cols}
+
+
+_TYPES: dict[str, tuple[Any, pa.DataType]] = {}
+
+
+def _offsets(lengths: Sequence[int]) -> pa.Array:
+    return pa.array([0, *accumulate(lengths)], pa.int32())  # small lists: faster than numpy
+
+
+def _values_column(name: str, values: np.ndarray, lengths: Sequence[int]) -> _Column:
+    """Rows of `lengths[i]` values each (scalars, colours); values (sum(lengths),)."""
+    descriptor, list_type = _TYPES[name]
+    return _Column(descriptor, pa.ListArray.from_arrays(_offsets(lengths), pa.array(values, list_type.value_type),
+                                                        type=list_type))
+
+
+def _points_column(name: str, points: np.ndarray) -> _Column:
+    """One point per row; points (rows, k)."""
+    descriptor, list_type = _TYPES[name]
+    fixed = list_type.value_type
+    flat = pa.array(np.ascontiguousarray(points).ravel(), fixed.value_type)
+    values = pa.FixedSizeListArray.from_arrays(flat, type=fixed)
+    return _Column(descriptor, pa.ListArray.from_arrays(_offsets([1] * len(points)), values, type=list_type))
+
+
+def _strips_column(name: str, rows: Sequence[list[np.ndarray] | None], k: int) -> _Column:
+    """Per row a list of strips ((p, k) arrays) or None (no value in that row: the last one stands)."""
+    descriptor, list_type = _TYPES[name]
+    strip_type = list_type.value_type
+    fixed = strip_type.value_type
+    strips = [st for r in rows if r for st in r]
+    pts = np.concatenate(strips) if strips else np.zeros((0, k))
+    values = pa.FixedSizeListArray.from_arrays(pa.array(pts.ravel(), fixed.value_type), type=fixed)
+    inner = pa.ListArray.from_arrays(_offsets([len(st) for st in strips]), values, type=strip_type)
+    mask = pa.array([r is None for r in rows])
+    return _Column(descriptor, pa.ListArray.from_arrays(_offsets([len(r) if r else 0 for r in rows]), inner,
+                                                        type=list_type, mask=mask))
 
 
 class _Track:
@@ -199,6 +276,8 @@ class RerunView:
 
     def __init__(self, rec: rr.RecordingStream, config: ViewConfig = ViewConfig(),
                  blueprint: rrb.Blueprint | None | str = "default", clock=time.monotonic):
+        if not _TYPES:
+            _TYPES.update(_component_types())
         self.rec = rec
         self._clock = clock  # wall clock for the send cadence (a benchmark may simulate it)
         self.config = config
@@ -241,7 +320,9 @@ class RerunView:
             self._bounds.add(team_time, step, scalars=list(BOUNDARIES))
             self._hops_buffered += 1
             now = self._clock()
-            if now - self._last_flush >= self.config.flush_s or self._hops_buffered >= self.config.flush_hops:
+            cfg = self.config
+            every = max(cfg.flush_s, 4 * len(self._tracks) / cfg.max_chunks_per_s)  # 4 entities per robot
+            if now - self._last_flush >= every or self._hops_buffered >= cfg.flush_hops:
                 self._flush(now)
 
     def on_event(self, team_time: float | None, text: str, level: str = "info") -> None:
@@ -327,18 +408,20 @@ class RerunView:
             return
         cfg = self.config
         trail = tr.trail
-        if not trail or t - trail[-1][0] >= cfg.trail_step_s:
-            trail.append((t, (lat, lon) if geo_ok else None, ned if ned_ok else None, colour))
+        point = (t, (lat, lon) if geo_ok else None, ned if ned_ok else None, colour)
+        new_point = not trail or t - trail[-1][0] >= cfg.trail_step_s
+        if new_point:
+            trail.append(point)
         else:  # the newest trail point follows the robot until the next one is due
-            trail[-1] = (trail[-1][0], (lat, lon) if geo_ok else None, ned if ned_ok else None, colour)
+            trail[-1] = (trail[-1][0], *point[1:])
         while t - trail[0][0] > cfg.trail_s:
             trail.popleft()
+        # the trail is sent when it gains a point, and on the last row of a send (see _flush): rows in
+        # between carry none, and the views keep the last one
         if geo_ok:
-            strips, colours = _strips(*_column(trail, 1))
-            tr.map.add(t, step, pos=(lat, lon), colour=colour, strips=strips, strip_colours=colours)
+            tr.map.add(t, step, pos=(lat, lon), colour=colour, trail=_trail(trail, 1) if new_point else None)
         if ned_ok:
-            strips, colours = _strips(*_column(trail, 2))
-            tr.world.add(t, step, pos=ned, colour=colour, strips=strips, strip_colours=colours)
+            tr.world.add(t, step, pos=ned, colour=colour, trail=_trail(trail, 2) if new_point else None)
         home = getattr(s, "home", None), getattr(s, "home_ned", None)
         if home[1] is not None:
             tr.home = home
@@ -347,35 +430,38 @@ class RerunView:
         self._last_flush = now
         self._hops_buffered = 0
         for sysid, tr in self._tracks.items():
-            if tr.map.t:
-                c = tr.map.cols
-                self._send(map_path(sysid), tr.map.indexes(),
-                           [*rr.GeoPoints.columns(positions=c["pos"], colors=_u32(c["colour"])),
-                            *rr.GeoLineStrings.columns(line_strings=_flat(c["strips"]),
-                                                       colors=_u32(_flat(c["strip_colours"]))
-                                                       ).partition(_lengths(c["strips"]))], len(tr.map.t))
-                tr.map.clear()
-            if tr.world.t:
-                c = tr.world.cols
-                self._send(world_path(sysid), tr.world.indexes(),
-                           [*rr.Points3D.columns(positions=c["pos"], colors=_u32(c["colour"])),
-                            *rr.LineStrips3D.columns(strips=_flat(c["strips"]),
-                                                     colors=_u32(_flat(c["strip_colours"]))
-                                                     ).partition(_lengths(c["strips"]))], len(tr.world.t))
-                tr.world.clear()
+            for rows, path, kind, k in ((tr.map, map_path(sysid), "Geo", 2), (tr.world, world_path(sysid), "3D", 3)):
+                if not rows.t:
+                    continue
+                c = rows.cols
+                if c["trail"][-1] is None:  # a send's last row always has the trail (a live view shows it)
+                    c["trail"][-1] = _trail(tr.trail, 1 if k == 2 else 2)
+                trails = [r if r is None else r[0] for r in c["trail"]]
+                colours = [x for r in c["trail"] if r is not None for x in r[1]]
+                n = len(rows.t)
+                points, lines = ("GeoPoints", "GeoLineStrings") if kind == "Geo" else ("Points3D", "LineStrips3D")
+                strips = "line_strings" if kind == "Geo" else "strips"
+                self._send(path, rows.indexes(), [
+                    _points_column(f"{points}:positions", np.array(c["pos"], dtype=np.float64)),
+                    _values_column(f"{points}:colors", _u32(c["colour"]), [1] * n),
+                    _strips_column(f"{lines}:{strips}", trails, k),
+                    _values_column(f"{lines}:colors", _u32(colours), [0 if r is None else len(r) for r in trails]),
+                ], n)
+                rows.clear()
             if tr.trust.t:
-                self._send(trust_path(sysid), tr.trust.indexes(), rr.Scalars.columns(scalars=tr.trust.cols["scalars"]),
-                           len(tr.trust.t))
+                n = len(tr.trust.t)
+                self._send(trust_path(sysid), tr.trust.indexes(),
+                           [_values_column("Scalars:scalars", np.array(tr.trust.cols["scalars"]), [1] * n)], n)
                 tr.trust.clear()
             if tr.band.t:
                 n = len(tr.band.t)
                 self._send(band_path(sysid), tr.band.indexes(),
-                           rr.Scalars.columns(scalars=np.array(tr.band.cols["scalars"])).partition([2] * n), n)
+                           [_values_column("Scalars:scalars", np.ravel(tr.band.cols["scalars"]), [2] * n)], n)
                 tr.band.clear()
         if self._bounds.t:
             n = len(self._bounds.t)
             self._send(BOUNDARIES_PATH, self._bounds.indexes(),
-                       rr.Scalars.columns(scalars=np.array(self._bounds.cols["scalars"])).partition([4] * n), n)
+                       [_values_column("Scalars:scalars", np.ravel(self._bounds.cols["scalars"]), [4] * n)], n)
             self._bounds.clear()
         if self._last_t is not None:
             self._send_homes_and_plan(self._last_t, max(self._step, 0))
@@ -425,14 +511,14 @@ class RerunView:
         self.rows += rows
 
 
-def _column(trail: deque, k: int) -> tuple[list, list]:
-    """The trail's points of one kind (1: lat/lon, 2: NED) that exist, with their colours."""
+def _trail(trail: deque, k: int) -> tuple[list[np.ndarray], list[int]]:
+    """The trail's strips and their colours, from its points of one kind (1: lat/lon, 2: NED)."""
     pts, cols = [], []
     for entry in trail:
         if entry[k] is not None:
             pts.append(entry[k])
             cols.append(entry[3])
-    return pts, cols
+    return _strips(pts, cols)
 
 
 def _origin_from(states: Iterable[Any]) -> tuple[float, float, float] | None:
