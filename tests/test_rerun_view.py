@@ -212,3 +212,18 @@ def test_rust_log_lines_are_off(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
     assert done.returncode == 0 and done.stderr == ""
+
+
+def test_latest_at_keeps_the_trail_between_its_rows(saved):
+    """Rerun's own query engine (latest-at, as the views draw): rows without a trail show the last one,
+    so the trail is never missing and at most one trail step behind the robot."""
+    pytest.importorskip("datafusion")
+    from rerun.chunk import ChunkStore
+    path, fed, _ = saved
+    times = pa.array([round((T0 + k + 0.5) * 1e9) for k in range(40)], pa.timestamp("ns"))
+    table = ChunkStore.from_chunks(chunks(path)).reader(
+        "time", contents="/world/uav1", fill_latest_at=True, using_index_values=times).to_arrow_table()
+    trails = table.column("/world/uav1:LineStrips3D:strips").to_pylist()
+    for k, trail in enumerate(trails[2:], start=2):
+        last = trail[-1][-1]
+        assert 4.0 * k - last[0] <= 4.0 * 2 + 1e-6  # robot at 4 m per hop, a trail point every 2 s
