@@ -167,7 +167,7 @@ class _Rows:
 
     def indexes(self) -> list:
         ns = [round(t * 1e9) for t in self.t]
-        return [_Index(TIME, pa.array(ns, pa.timestamp("ns"))), _Index(STEP, pa.array(self.step, pa.int64()))]
+        return [_Arrow(TIME, pa.array(ns, pa.timestamp("ns"))), _Arrow(STEP, pa.array(self.step, pa.int64()))]
 
     def clear(self) -> None:
         self.t.clear()
@@ -180,27 +180,18 @@ class _Rows:
 # component_descriptor()/as_arrow_array(). Building the arrow arrays from numpy here costs a tenth of
 # the archetypes' `.columns()` conversions, which dominated the view's CPU with 100 robots.
 
-class _Index:
-    __slots__ = ("name", "array")
+class _Arrow:
+    """An index (key: timeline name) or a component column (key: its descriptor) and its arrow array."""
 
-    def __init__(self, name: str, array: pa.Array):
-        self.name, self.array = name, array
+    __slots__ = ("key", "array")
+
+    def __init__(self, key: Any, array: pa.Array):
+        self.key, self.array = key, array
 
     def timeline_name(self) -> str:
-        return self.name
+        return self.key
 
-    def as_arrow_array(self) -> pa.Array:
-        return self.array
-
-
-class _Column:
-    __slots__ = ("descriptor", "array")
-
-    def __init__(self, descriptor: Any, array: pa.Array):
-        self.descriptor, self.array = descriptor, array
-
-    def component_descriptor(self) -> Any:
-        return self.descriptor
+    component_descriptor = timeline_name
 
     def as_arrow_array(self) -> pa.Array:
         return self.array
@@ -224,23 +215,23 @@ def _offsets(lengths: Sequence[int]) -> pa.Array:
     return pa.array([0, *accumulate(lengths)], pa.int32())  # small lists: faster than numpy
 
 
-def _values_column(name: str, values: np.ndarray, lengths: Sequence[int]) -> _Column:
+def _values_column(name: str, values: np.ndarray, lengths: Sequence[int]) -> _Arrow:
     """Rows of `lengths[i]` values each (scalars, colours); values (sum(lengths),)."""
     descriptor, list_type = _TYPES[name]
-    return _Column(descriptor, pa.ListArray.from_arrays(_offsets(lengths), pa.array(values, list_type.value_type),
+    return _Arrow(descriptor, pa.ListArray.from_arrays(_offsets(lengths), pa.array(values, list_type.value_type),
                                                         type=list_type))
 
 
-def _points_column(name: str, points: np.ndarray) -> _Column:
+def _points_column(name: str, points: np.ndarray) -> _Arrow:
     """One point per row; points (rows, k)."""
     descriptor, list_type = _TYPES[name]
     fixed = list_type.value_type
     flat = pa.array(np.ascontiguousarray(points).ravel(), fixed.value_type)
     values = pa.FixedSizeListArray.from_arrays(flat, type=fixed)
-    return _Column(descriptor, pa.ListArray.from_arrays(_offsets([1] * len(points)), values, type=list_type))
+    return _Arrow(descriptor, pa.ListArray.from_arrays(_offsets([1] * len(points)), values, type=list_type))
 
 
-def _strips_column(name: str, rows: Sequence[list[np.ndarray] | None], k: int) -> _Column:
+def _strips_column(name: str, rows: Sequence[list[np.ndarray] | None], k: int) -> _Arrow:
     """Per row a list of strips ((p, k) arrays) or None (no value in that row: the last one stands)."""
     descriptor, list_type = _TYPES[name]
     strip_type = list_type.value_type
@@ -250,7 +241,7 @@ def _strips_column(name: str, rows: Sequence[list[np.ndarray] | None], k: int) -
     values = pa.FixedSizeListArray.from_arrays(pa.array(pts.ravel(), fixed.value_type), type=fixed)
     inner = pa.ListArray.from_arrays(_offsets([len(st) for st in strips]), values, type=strip_type)
     mask = pa.array([r is None for r in rows])
-    return _Column(descriptor, pa.ListArray.from_arrays(_offsets([len(r) if r else 0 for r in rows]), inner,
+    return _Arrow(descriptor, pa.ListArray.from_arrays(_offsets([len(r) if r else 0 for r in rows]), inner,
                                                         type=list_type, mask=mask))
 
 
