@@ -15,6 +15,7 @@ import pytest
 import trust_monitor.views  # noqa: F401
 import rerun as rr
 from rerun.chunk import RrdReader
+from rerun.error_utils import RerunWarning
 
 from bridge.state import RobotState, TeamFrame
 from trust_monitor.views import sinks
@@ -227,3 +228,36 @@ def test_latest_at_keeps_the_trail_between_its_rows(saved):
     for k, trail in enumerate(trails[2:], start=2):
         last = trail[-1][-1]
         assert 4.0 * k - last[0] <= 4.0 * 2 + 1e-6  # robot at 4 m per hop, a trail point every 2 s
+
+
+KILLED_WRITER = """
+import sys, time
+import trust_monitor.views, rerun as rr
+from bridge.state import RobotState
+from trust_monitor.views.rerun_view import RerunView, ViewConfig
+rec = rr.RecordingStream("killed"); rec.save(sys.argv[1])
+view = RerunView(rec, ViewConfig(flush_s=0.5))
+states = {1: RobotState(1)}
+for k in range(100000):
+    states[1].pos_ned = (float(k), 0.0, -10.0)
+    view.on_hop(1.8e9 + k, [{"t": 1.8e9 + k, "sysid": 1, "trust": k / 1e5, "level": 0.0}], states)
+    print(k, flush=True)
+    time.sleep(0.05)
+"""
+
+
+def test_a_killed_writer_leaves_a_readable_rrd(tmp_path):
+    """SIGKILL: no footer, but every send before the last half second is in the file."""
+    path = tmp_path / "killed.rrd"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, path], stdout=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if int(line) >= 30:
+                break
+    finally:
+        proc.kill()
+        proc.wait(10)
+    with pytest.warns(RerunWarning, match="no footer"):
+        got = rows(path, "/trust/uav1", "Scalars:scalars")
+    assert 30 - 15 <= len(got) <= 31  # 20 hops a second, sent every 0.5 s
+    assert [v[0] for _, v in got] == pytest.approx([k / 1e5 for k in range(len(got))])
