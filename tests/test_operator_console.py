@@ -204,6 +204,7 @@ def test_commands_without_a_window_or_escalation_say_so(files):
     assert c.execute("answer 8 4")[0].startswith("? Q8 asks uav2 or uav5")
     assert c.execute("answer 7 uav4")[0].startswith("? Q7 is a rate question")
     assert len(store) == 0
+    assert c.execute("answer 8 5")[0].startswith("stored: Q8: uav5 over uav2")  # the sysid itself
 
 
 def test_announcements_escalations_questions_and_expiry(files):
@@ -300,3 +301,17 @@ def test_interactive_prompt_ends_when_stop_is_set(files):
         t = time.monotonic()
         run_operator(FakeMonitor(), store, rec.write, interactive=True, script=None, stop=stop)
     assert time.monotonic() - t < 5
+
+
+def test_records_from_bridge_objects():
+    from bridge.guidance import CommandResult
+    from bridge.state import RobotState
+
+    s = RobotState(4)
+    s.mode, s.armed, s.battery_remaining = "Hold", True, 0.42
+    s.link.stale, s.link.lost, s.link.received = True, 1, 99
+    st = RobotStatus.of(s, {"sysid": 4, "trust": 0.1})
+    assert (st.sysid, st.mode, st.armed, st.link_stale, st.loss_pct, st.battery) == (4, "Hold", True, True, 1.0, 0.42)
+    assert RobotStatus.of(RobotState(5), None).battery is None  # NaN: unknown
+    out = GuideOutcome.of(CommandResult(4, "hold", 176, "accepted", "ACCEPTED", 1, 0.1), "Hold")
+    assert out == GuideOutcome(4, "hold", "accepted", "ACCEPTED", "Hold")

@@ -3,7 +3,7 @@
     rate N K       robot N's last 10 s, K = 1..5 (1 = no trust, 5 = full trust)
     prefer A B     robot A's last 10 s was more trustworthy than robot B's
     answer Q K     question Q: K = 1..5 for a rate question; for a prefer question 1 or 2 (the first or
-                   second robot it names) or the robot itself as uavN
+                   second robot it names), or the robot itself (uavN, or its number if not 1 or 2)
     hold N | rtl N | land N | resume N     guidance; also as QGC names PX4's modes: Hold, Return, Land,
                    Mission (mission = resume, return = rtl)
     ack N          seen the robot's escalation (it stays open)

@@ -72,7 +72,8 @@ def clock_text(t: float | None) -> str:
 def _trust_text(rec: dict | None) -> str:
     if rec is None or rec.get("trust") is None:
         return "  --  "
-    return f"{rec['trust']:+.2f} ({int(round((rec['level'] + 1) * 2)) + 1}/5)"
+    key = "?" if rec.get("level") is None else int(round((rec["level"] + 1) * 2)) + 1
+    return f"{rec['trust']:+.2f} ({key}/5)"
 
 
 def robot_line(r) -> str:
@@ -219,9 +220,9 @@ class Console:
             if c.pick is not None:
                 pick = c.pick
             elif c.key in (1, 2):
-                pick = (a, b)[c.key - 1]
+                pick = (a, b)[c.key - 1]  # positional, even when a robot is uav1 or uav2
             else:
-                pick = None
+                pick = c.key  # a bare sysid of the pair
             if pick not in (a, b):
                 raise CommandError(f"Q{c.qid} asks uav{a} or uav{b}: answer {c.qid} 1, 2, uav{a} or uav{b}")
             refs = {s: WindowRef(src, s, t0, t1, dict(f)) for s, f in zip((a, b), q["features"])}
@@ -365,6 +366,7 @@ def run_operator(monitor: Monitor, store: FeedbackStore, write: Callable[[str, d
       toolbar; `--script` lines run first. Ctrl-C or Ctrl-D at the prompt = quit (sets `stop`).
     - else: `script` lines, then stdin's when it is not a terminal, source `script`; the end of that
       input ends input only, and the status is printed every `status_s` until `stop`.
+    Ctrl-C (at the prompt, or as KeyboardInterrupt in scripted mode) and `quit` set `stop` and return.
     `live` calls it in its main thread (or any thread) beside its ingest thread; SIGTERM there should
     set `stop`, which ends this within half a second."""
     console = Console(monitor, store, write, who=who, on_event=on_event)
@@ -373,7 +375,10 @@ def run_operator(monitor: Monitor, store: FeedbackStore, write: Callable[[str, d
         if interactive:
             asyncio.run(_interactive(console, script, stop))
         else:
-            _scripted(console, script, stop, status_s, out, read_stdin=not sys.stdin.isatty())
+            piped = sys.stdin is not None and not sys.stdin.isatty()
+            _scripted(console, script, stop, status_s, out, read_stdin=piped)
+    except KeyboardInterrupt:  # Ctrl-C outside the prompt (scripted mode): the monitor stops
+        console.quit_requested = True
     finally:
         if console.quit_requested:
             stop.set()

@@ -10,8 +10,9 @@ to a few seconds, until the vehicle's ACK); the console runs it off the prompt's
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 
 @dataclass(frozen=True)
@@ -25,6 +26,13 @@ class RobotStatus:
     link_stale: bool = False  # RobotState.link.stale
     loss_pct: float = 0.0  # RobotState.link.loss_pct
     battery: float | None = None  # 0..1 (RobotState.battery_remaining), None if unknown
+
+    @classmethod
+    def of(cls, state: Any, record: dict | None) -> "RobotStatus":
+        """From a bridge.state.RobotState (copied: safe to keep) and the robot's latest trust record."""
+        battery = state.battery_remaining
+        return cls(state.sysid, record, state.mode, state.armed, state.link.stale, state.link.loss_pct,
+                   battery if math.isfinite(battery) else None)
 
 
 @dataclass(frozen=True)
@@ -56,6 +64,11 @@ class GuideOutcome:
     outcome: str  # accepted | rejected | timed_out | unsent
     result: str | None = None  # MAV_RESULT name from the ACK
     mode: str | None = None  # the vehicle's mode after the answer (from its next heartbeat, or as known)
+
+    @classmethod
+    def of(cls, result: Any, mode: str | None) -> "GuideOutcome":
+        """From bridge.guidance.CommandResult and the robot's mode (RobotState.mode) after it."""
+        return cls(result.sysid, result.action, result.outcome, result.result, mode)
 
 
 @dataclass(frozen=True)
