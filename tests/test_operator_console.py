@@ -315,3 +315,22 @@ def test_records_from_bridge_objects():
     assert RobotStatus.of(RobotState(5), None).battery is None  # NaN: unknown
     out = GuideOutcome.of(CommandResult(4, "hold", 176, "accepted", "ACCEPTED", 1, 0.1), "Hold")
     assert out == GuideOutcome(4, "hold", "accepted", "ACCEPTED", "Hold")
+
+
+def test_no_prompt_reads_nothing(files, monkeypatch):
+    import argparse
+
+    from trust_monitor.operator.console import add_operator_arguments, operator_options
+
+    store, rec, _ = files
+    ap = argparse.ArgumentParser()
+    add_operator_arguments(ap)
+    args = ap.parse_args(["--no-prompt"])
+    assert operator_options(args) == {"interactive": False, "script": None, "read_stdin": False}
+    assert ap.parse_args([]).feedback.as_posix() == "logs/feedback.sqlite"
+    monkeypatch.setattr("sys.stdin", io.StringIO("rate 1 4\n"))
+    out, stop = io.StringIO(), threading.Event()
+    threading.Timer(0.8, stop.set).start()
+    run_operator(FakeMonitor(), store, rec.write, stop=stop, out=out, status_s=0.3, **operator_options(args))
+    assert len(store) == 0 and "stored" not in out.getvalue() and "team time" in out.getvalue()
+    assert operator_options(ap.parse_args([]))["read_stdin"]  # stdin is a pipe here: scripted

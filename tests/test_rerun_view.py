@@ -170,9 +170,9 @@ def test_default_mode_needs_a_display():
 
 def test_open_view_save_and_off(tmp_path, capsys):
     assert sinks.open_view("off", tmp_path / "x.rrd") is None
-    session = sinks.open_view("save", tmp_path / "logs" / "run.rrd")
-    fly(session.view, robots=2, hops=3)
-    session.close()
+    view = sinks.open_view("save", tmp_path / "logs" / "run.rrd")
+    fly(view, robots=2, hops=3)
+    view.close()
     err = capsys.readouterr().err
     assert f"open it with: rerun {tmp_path / 'logs' / 'run.rrd'}" in err
     assert {"/trust/uav1", "/trust/uav2"} <= {ch.entity_path for ch in chunks(tmp_path / "logs" / "run.rrd")}
@@ -181,26 +181,26 @@ def test_open_view_save_and_off(tmp_path, capsys):
 def test_open_view_spawn_without_display_saves(tmp_path, capsys, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    session = sinks.open_view("spawn", tmp_path / "run.rrd")  # must not start a viewer here
-    session.close()
-    assert "saving instead" in capsys.readouterr().err and session.child is None
+    view = sinks.open_view("spawn", tmp_path / "run.rrd")  # must not start a viewer here
+    view.close()
+    assert "saving instead" in capsys.readouterr().err and view.server is None
 
 
 @pytest.mark.slow
 def test_serve_on_loopback(tmp_path, capsys):
     if sinks.viewer_binary() is None:
         pytest.skip("rerun CLI not installed")
-    session = sinks.open_view("serve", tmp_path / "run.rrd")
+    view = sinks.open_view("serve", tmp_path / "run.rrd")
     try:
         line = capsys.readouterr().err
         url = line.split("open ", 1)[1].split(" in a browser")[0]
         assert url.startswith("http://127.0.0.1:")
         page = urllib.request.urlopen(url, timeout=10).read(200)
         assert b"<html" in page.lower() or b"<!doctype html" in page.lower()
-        fly(session.view, robots=2, hops=3)
+        fly(view, robots=2, hops=3)
     finally:
-        session.close()
-    assert session.child.poll() is not None  # the server ended with the run
+        view.close()
+    assert view.server.poll() is not None  # the server ended with the run
     assert "/trust/uav1" in {ch.entity_path for ch in chunks(tmp_path / "run.rrd")}
 
 

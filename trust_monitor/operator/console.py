@@ -65,6 +65,15 @@ def add_operator_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-prompt", action="store_true", help="no operator input: monitor only")
 
 
+def operator_options(args: argparse.Namespace) -> dict:
+    """`run_operator`'s input options from the parsed `add_operator_arguments` flags and the terminal:
+    `run_operator(monitor, store, write, stop=stop, **operator_options(args))`."""
+    tty = sys.stdin is not None and sys.stdin.isatty()
+    if args.no_prompt:
+        return {"interactive": False, "script": None, "read_stdin": False}
+    return {"interactive": tty, "script": args.script, "read_stdin": not tty}
+
+
 def clock_text(t: float | None) -> str:
     return "--:--:--" if t is None else datetime.fromtimestamp(t, timezone.utc).strftime("%H:%M:%S")
 
@@ -357,15 +366,16 @@ class Console:
 
 
 def run_operator(monitor: Monitor, store: FeedbackStore, write: Callable[[str, dict], Any], *,
-                 interactive: bool, script: Path | None, stop: threading.Event,
+                 interactive: bool, script: Path | None, stop: threading.Event, read_stdin: bool = True,
                  on_event: Callable[[float | None, str, str], Any] | None = None, who: str = "operator",
                  status_s: float = 10.0, out: TextIO | None = None) -> Console:
     """Run the operator's side until `stop` is set (or `quit`, which sets it); returns the Console.
 
     - `interactive` (stdin is a terminal and no --no-prompt): the prompt, with completion and a status
       toolbar; `--script` lines run first. Ctrl-C or Ctrl-D at the prompt = quit (sets `stop`).
-    - else: `script` lines, then stdin's when it is not a terminal, source `script`; the end of that
-      input ends input only, and the status is printed every `status_s` until `stop`.
+    - else: `script` lines, then stdin's when it is not a terminal (and `read_stdin`: False for
+      --no-prompt), source `script`; the end of that input ends input only, and the status is printed
+      every `status_s` until `stop`. `operator_options(args)` gives these three from the flags.
     Ctrl-C (at the prompt, or as KeyboardInterrupt in scripted mode) and `quit` set `stop` and return.
     `live` calls it in its main thread (or any thread) beside its ingest thread; SIGTERM there should
     set `stop`, which ends this within half a second."""
@@ -375,7 +385,7 @@ def run_operator(monitor: Monitor, store: FeedbackStore, write: Callable[[str, d
         if interactive:
             asyncio.run(_interactive(console, script, stop))
         else:
-            piped = sys.stdin is not None and not sys.stdin.isatty()
+            piped = read_stdin and sys.stdin is not None and not sys.stdin.isatty()
             _scripted(console, script, stop, status_s, out, read_stdin=piped)
     except KeyboardInterrupt:  # Ctrl-C outside the prompt (scripted mode): the monitor stops
         console.quit_requested = True

@@ -36,7 +36,7 @@ import threading
 import time
 from collections import deque
 from itertools import accumulate
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -266,10 +266,13 @@ class RerunView:
     """
 
     def __init__(self, rec: rr.RecordingStream, config: ViewConfig = ViewConfig(),
-                 blueprint: rrb.Blueprint | None | str = "default", clock=time.monotonic):
+                 blueprint: rrb.Blueprint | None | str = "default", clock=time.monotonic,
+                 on_close: Callable[[], Any] | None = None):
         if not _TYPES:
             _TYPES.update(_component_types())
         self.rec = rec
+        self._on_close = on_close  # e.g. ends the server child `open_view` started
+        self.server = None
         self._clock = clock  # wall clock for the send cadence (a benchmark may simulate it)
         self.config = config
         self._lock = threading.Lock()
@@ -354,6 +357,8 @@ class RerunView:
         except RuntimeError:
             pass  # a viewer that went away: what it missed is still in the .rrd file
         self.rec.disconnect()
+        if self._on_close is not None:
+            self._on_close()
 
     # ---------------------------------------------------------------- internals
 

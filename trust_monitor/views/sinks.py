@@ -54,29 +54,24 @@ def default_mode(env: dict[str, str] | None = None) -> str:
     return "spawn" if has_display and viewer_binary() is not None else "save"
 
 
-class ViewSession:
-    """A RerunView and the child process (viewer server) started for it; `close()` ends both."""
-
-    def __init__(self, view: RerunView, child: subprocess.Popen | None = None):
-        self.view = view
-        self.child = child
-
-    def close(self) -> None:
-        self.view.close()
-        if self.child is not None and self.child.poll() is None:
-            os.killpg(self.child.pid, signal.SIGTERM)  # its own process group: the viewer's children too
+def _stopper(child: subprocess.Popen):
+    """Ends a server child and its process group (it runs in its own session)."""
+    def stop() -> None:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGTERM)
             try:
-                self.child.wait(5.0)
+                child.wait(5.0)
             except subprocess.TimeoutExpired:
-                os.killpg(self.child.pid, signal.SIGKILL)
-                self.child.wait()
+                os.killpg(child.pid, signal.SIGKILL)
+                child.wait()
+    return stop
 
 
 def open_view(mode: str | None, rrd_path: str | Path, app_id: str = "trust-monitor", *,
-              config: ViewConfig = ViewConfig(), out: TextIO | None = None) -> ViewSession | None:
+              config: ViewConfig = ViewConfig(), out: TextIO | None = None) -> RerunView | None:
     """Open the view for `mode` (None: the default), saving to `rrd_path`; prints one line saying where
-    it is. Returns None for `off`. Raises OSError (one-line message) when the file or the server cannot
-    be opened."""
+    it is. Returns None for `off`. `close()` on the view also ends the `serve` server. Raises OSError
+    (one-line message) when the file or the server cannot be opened."""
     mode = default_mode() if mode is None else mode
     out = sys.stderr if out is None else out
     if mode == "off":
@@ -111,7 +106,9 @@ def open_view(mode: str | None, rrd_path: str | Path, app_id: str = "trust-monit
         where = f"rerun: saving {rrd_path}; open it with: rerun {rrd_path}"
     rec.set_sinks(*sinks, default_blueprint=default_blueprint())
     print(where, file=out, flush=True)
-    return ViewSession(RerunView(rec, config, blueprint=None), child)  # blueprint: sent by set_sinks
+    view = RerunView(rec, config, blueprint=None, on_close=None if child is None else _stopper(child))
+    view.server = child  # the serve child, None otherwise
+    return view  # (the blueprint went with set_sinks)
 
 
 def _free_port() -> int:
