@@ -218,7 +218,7 @@ def test_announcements_escalations_questions_and_expiry(files):
     m.open_escalation(3, eid=11)
     new = c.poll()
     assert new[0].startswith("ESCALATION uav3 low_trust for 12 s, driven by formation_error, trust -0.70")
-    assert ("warn" in [lv for text, lv in events if text.startswith("ESCALATION")])
+    assert events == []  # announcements are the prompt's; the view logs the records themselves
     assert c.poll() == []  # announced once
     with m.lock:
         m.questions.pop(7)
@@ -229,6 +229,7 @@ def test_announcements_escalations_questions_and_expiry(files):
     assert c.execute("ack 3")[0].startswith("acknowledged: uav3 low_trust (still open")
     assert c.execute("resolve 3") == ["resolved: uav3 low_trust"]
     assert c.poll() == []  # resolved by the operator: no "closed" line
+    assert events == [("operator acknowledged uav3 low_trust", "info"), ("operator resolved uav3 low_trust", "info")]
 
 
 def test_stdin_end_ends_input_only(files, monkeypatch):

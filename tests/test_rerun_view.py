@@ -57,6 +57,11 @@ def fly(view: RerunView, robots: int = 6, hops: int = 40) -> list[dict]:
         fed += recs
         if k == 10:
             view.on_event(None, "uav2 low_trust opened (driver formation_error)", "warn")
+        if k == 20:
+            view.on_escalation({"id": 4, "sysid": 5, "reason": "link_lost", "event": "close", "opened_t": T0 + 12.0,
+                                "closed_t": T0 + 19.0, "trust": None, "level": None, "driver": None, "how": "link_back"})
+            view.on_question({"id": 7, "t": T0 + 20.5, "kind": "prefer", "sysids": [2, 5], "window": [0, 1],
+                              "features": [{}, {}], "expires_t": T0 + 100})
     return fed
 
 
@@ -145,8 +150,10 @@ def test_static_styling_never_hides_a_timed_component(saved):
 def test_event_log(saved):
     path, _, _ = saved
     texts = rows(path, "/events", "TextLog:text")
-    assert texts == [(round((T0 + 10.5) * 1e9), ["uav2 low_trust opened (driver formation_error)"])]
-    assert rows(path, "/events", "TextLog:level")[0][1] == ["WARN"]
+    assert texts == [(round((T0 + 10.5) * 1e9), ["uav2 low_trust opened (driver formation_error)"]),
+                     (round((T0 + 19.0) * 1e9), ["escalation 4: uav5 link_lost closed (link_back)"]),
+                     (round((T0 + 20.5) * 1e9), ["Q7: which is more trustworthy, uav2 or uav5?"])]
+    assert [v for _, v in rows(path, "/events", "TextLog:level")] == [["WARN"], ["INFO"], ["INFO"]]
 
 
 def test_rerun_cli_verifies_the_file(saved):

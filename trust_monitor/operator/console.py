@@ -138,8 +138,8 @@ class _Given:
 class Console:
     """The operator's commands against `monitor`; feedback to `store` and `write(topic, obj)`.
 
-    `on_event(team_time, text, level)` (e.g. RerunView.on_event) gets operator actions, vehicle answers
-    and the announcements. `who` names the operator in the store. Thread-safe."""
+    `on_event(team_time, text, level)` (e.g. RerunView.on_event) gets the operator's actions and the
+    vehicles' answers. `who` names the operator in the store. Thread-safe."""
 
     def __init__(self, monitor: Monitor, store: FeedbackStore, write: Callable[[str, dict], Any], *,
                  who: str = "operator", on_event: Callable[[float | None, str, str], Any] | None = None):
@@ -357,9 +357,7 @@ class Console:
                     if qid not in now_q and qid not in self._answered]
             self._seen_questions = now_q
             self._answered &= set(now_q)  # bounded: only the open ones matter
-        for line in out:
-            self._event(line, "warn" if line.startswith("ESCALATION") else "info")
-        return out
+        return out  # (the view logs escalations and questions from their records, at their own times)
 
 
 # ---------------------------------------------------------------- running it

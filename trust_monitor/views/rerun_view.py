@@ -12,7 +12,7 @@ Entities (DESIGN.md), every timed row on the timelines ``time`` (team time, a ti
 | `/trust/boundaries` | Scalars: the four level boundaries (±0.25, ±0.75), drawn as grey lines | one per hop |
 | `/map/home`, `/world/home` | the robots' home positions | when they change |
 | `/map/plan/*`, `/world/plan/*` | `route`, `targets`, `home` from `set_plan` | at the next send |
-| `/events` | TextLog: escalations, questions, operator actions, vehicle answers | one per event |
+| `/events` | TextLog: escalations, questions (`on_escalation`, `on_question`), operator actions and vehicle answers (`on_event`) | one per event |
 
 A trail is the robot's positions over the last `trail_s` of team time, one point every
 `trail_step_s`, split into strips by trust level so each piece has the colour of the level the robot
@@ -26,7 +26,7 @@ chunk per 30 hops); a team large enough to exceed `max_chunks_per_s` is sent les
 every 6.7 s). A chunk costs about 1.2 kB of file and ~0.6 kB of footer index in memory, so sends,
 not rows, set the size of a file: see trust_monitor/OPERATOR.md for the measured figures.
 
-Not thread-safe by accident: one lock serialises the feeding calls, so the scorer (`on_hop`) and the
+Thread-safe: one lock serialises the feeding calls, so the scorer (`on_hop`) and the
 operator (`on_event`) may call from different threads. Rerun errors raise (strict mode in tests).
 """
 from __future__ import annotations
@@ -327,6 +327,22 @@ class RerunView:
             lvl = _EVENT_LEVELS.get(str(level).lower(), "INFO")
             self._send(EVENTS, [rr.TimeColumn(TIME, timestamp=[t]), rr.TimeColumn(STEP, sequence=[max(self._step, 0)])],
                        rr.TextLog.columns(text=[text], level=[lvl]), 1)
+
+    def on_escalation(self, event: dict) -> None:
+        """A `/trust/escalations` message (open or close) as a line at its own team time."""
+        who = f"uav{event['sysid']} {event['reason']}"
+        if event["event"] == "open":
+            trust = "" if event.get("trust") is None else f", trust {event['trust']:+.2f}"
+            driver = f", driven by {event['driver']}" if event.get("driver") else ""
+            self.on_event(event.get("opened_t"), f"escalation {event['id']}: {who} opened{trust}{driver}", "warn")
+        else:
+            self.on_event(event.get("closed_t"), f"escalation {event['id']}: {who} closed ({event.get('how')})", "info")
+
+    def on_question(self, question: dict) -> None:
+        """A `/trust/questions` record as a line at its team time."""
+        robots = " or ".join(f"uav{s}" for s in question["sysids"])
+        what = f"rate {robots}" if question["kind"] == "rate" else f"which is more trustworthy, {robots}?"
+        self.on_event(question.get("t"), f"Q{question['id']}: {what}", "info")
 
     def set_plan(self, route_ned: Sequence[Sequence[float]] | None, targets_ned: Sequence[Sequence[float]] | None,
                  home_ned: Sequence[float] | None = None,
