@@ -335,3 +335,18 @@ def test_no_prompt_reads_nothing(files, monkeypatch):
     run_operator(FakeMonitor(), store, rec.write, stop=stop, out=out, status_s=0.3, **operator_options(args))
     assert len(store) == 0 and "stored" not in out.getvalue() and "team time" in out.getvalue()
     assert operator_options(ap.parse_args([]))["read_stdin"]  # stdin is a pipe here: scripted
+
+
+def test_completion_of_commands_robots_and_questions():
+    from prompt_toolkit.document import Document
+
+    from trust_monitor.operator.console import RobotCompleter
+
+    comp = RobotCompleter(FakeMonitor(robots=(1, 2, 12)))
+
+    def words(text):
+        return [c.text for c in comp.get_completions(Document(text), None)]
+
+    assert words("ra") == ["rate"] and "resolve" in words("re") and "mission" in words("mi")
+    assert words("hold ") == ["uav1", "uav2", "uav12"] and words("rate uav1") == ["uav1", "uav12"]
+    assert words("answer ") == ["7", "8"] and words("undo ") == []

@@ -268,3 +268,11 @@ def test_a_killed_writer_leaves_a_readable_rrd(tmp_path):
         got = rows(path, "/trust/uav1", "Scalars:scalars")
     assert 30 - 15 <= len(got) <= 31  # 20 hops a second, sent every 0.5 s
     assert [v[0] for _, v in got] == pytest.approx([k / 1e5 for k in range(len(got))])
+
+
+def test_an_unwritable_rrd_is_a_one_line_oserror(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OSError):
+        sinks.open_view("save", tmp_path / "file" / "run.rrd")  # a parent that is a file
+    with pytest.raises(OSError, match="cannot write"):
+        sinks.open_view("save", tmp_path)  # a directory, not a file

@@ -88,13 +88,20 @@ def open_view(mode: str | None, rrd_path: str | Path, app_id: str = "trust-monit
         raise OSError("--rerun serve needs the `rerun` command (from rerun-sdk), which is not installed")
     rec = rr.RecordingStream(app_id)
     child = None
-    sinks: list = [rr.FileSink(rrd_path)]
+    try:
+        sinks: list = [rr.FileSink(rrd_path)]
+    except (RuntimeError, ValueError) as err:
+        raise OSError(f"cannot write {rrd_path}: {err}") from None
     if mode == "spawn":
-        if not _listening(VIEWER_PORT):
-            _start([binary, "--port", str(VIEWER_PORT)], VIEWER_PORT, detach=True)  # outlives the run
-        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy"))
-        where = f"rerun: streaming to the viewer; also saving {rrd_path}"
-    elif mode == "serve":
+        try:
+            if not _listening(VIEWER_PORT):
+                _start([binary, "--port", str(VIEWER_PORT)], VIEWER_PORT, detach=True)  # outlives the run
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy"))
+            where = f"rerun: streaming to the viewer; also saving {rrd_path}"
+        except OSError as err:
+            print(f"rerun: {err}; saving instead", file=out)
+            mode = "save"
+    if mode == "serve":
         grpc_port, web_port = _free_port(), _free_port()
         child = _start([binary, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
                         "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"], web_port)
@@ -102,9 +109,14 @@ def open_view(mode: str | None, rrd_path: str | Path, app_id: str = "trust-monit
         sinks.append(rr.GrpcSink(url))
         where = (f"rerun: open http://127.0.0.1:{web_port}/?url={urllib.parse.quote(url, safe='')} in a browser; "
                  f"also saving {rrd_path}")
-    else:
+    elif mode == "save":
         where = f"rerun: saving {rrd_path}; open it with: rerun {rrd_path}"
-    rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+    try:
+        rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+    except (RuntimeError, ValueError) as err:  # rerun reports a file it cannot create this way
+        if child is not None:
+            _stopper(child)()
+        raise OSError(f"cannot write {rrd_path}: {err}") from None
     print(where, file=out, flush=True)
     view = RerunView(rec, config, blueprint=None, on_close=None if child is None else _stopper(child))
     view.server = child  # the serve child, None otherwise
