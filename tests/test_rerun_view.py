@@ -276,3 +276,48 @@ def test_an_unwritable_rrd_is_a_one_line_oserror(tmp_path):
         sinks.open_view("save", tmp_path / "file" / "run.rrd")  # a parent that is a file
     with pytest.raises(OSError, match="cannot write"):
         sinks.open_view("save", tmp_path)  # a directory, not a file
+
+
+def test_fed_from_the_real_bridge(tmp_path):
+    """States from the bridge's Ingest on a simulated team's real MAVLink: the map and the 3-D view
+    show the robots where the bridge has them, and the plan lands on the map at the team's origin
+    (worked out from the robots, no origin given)."""
+    from bridge.bench_ingest import team_stream
+    from bridge.ingest import Ingest, IngestConfig
+
+    rec = rr.RecordingStream("trust-monitor-test")
+    path = tmp_path / "bridge.rrd"
+    rec.save(path)
+    view = RerunView(rec, ViewConfig(flush_s=1e9, flush_hops=10))
+    ing = Ingest(IngestConfig())
+    view.set_plan([(0.0, 0.0, -50.0), (300.0, 300.0, -50.0)], [(300.0, 300.0, -50.0)])
+    seen = []
+
+    class Hops:
+        def __init__(self):
+            self.t_end, self.windows = None, []
+
+        def on_window(self, w):
+            if self.t_end is not None and w.t_end != self.t_end:
+                self.hop()
+            self.t_end = w.t_end
+            self.windows.append(w)
+
+        def hop(self):
+            records = [{"t": w.t_end, "sysid": w.sysid, "trust": 0.5, "level": 0.5} for w in self.windows]
+            view.on_hop(self.t_end, records, ing.robots)
+            seen.append({s: (r.lat, r.lon, r.pos_ned) for s, r in ing.robots.items()})
+            self.windows = []
+
+    ing.listeners.append(Hops())
+    for chunk in team_stream(vehicles=3, seconds=40.0):
+        ing.feed(chunk)
+    view.close()
+    assert len(seen) >= 20
+    lat, lon, ned = seen[-1][2]
+    assert rows(path, "/map/uav2", "GeoPoints:positions")[-1][1][0] == pytest.approx([lat, lon], abs=1e-9)
+    assert rows(path, "/world/uav2", "Points3D:positions")[-1][1][0] == pytest.approx(list(ned), abs=1e-3)
+    route = rows(path, "/map/plan/route", "GeoLineStrings:line_strings")[0][1][0]
+    origin = ing.team.origin
+    assert route[0] == pytest.approx([origin[0], origin[1]], abs=1e-6)  # ~0.1 m
+    assert route[1] == pytest.approx(list(TeamFrame(origin).lla(300.0, 300.0, -50.0)[:2]), abs=1e-6)

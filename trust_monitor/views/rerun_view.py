@@ -307,9 +307,10 @@ class RerunView:
             self._last_t = team_time
             for rec in trust_records:
                 self._record(self._track(int(rec["sysid"])), rec, step)
+            robots = list(states.items())  # one step under the GIL: the ingest thread may add robots
             if self._origin is None:
-                self._origin = _origin_from(states.values())
-            for sysid, state in states.items():
+                self._origin = _origin_from(s for _, s in robots)
+            for sysid, state in robots:
                 self._position(self._track(int(sysid)), state, team_time, step)
             self._bounds.add(team_time, step, scalars=list(BOUNDARIES))
             self._hops_buffered += 1
