@@ -82,7 +82,7 @@ def _trust_text(rec: dict | None) -> str:
     if rec is None or rec.get("trust") is None:
         return "  --  "
     key = "?" if rec.get("level") is None else int(round((rec["level"] + 1) * 2)) + 1
-    return f"{rec['trust']:+.2f} ({key}/5)"
+    return f"{round(rec['trust'], 2) + 0.0:+.2f} ({key}/5)"  # + 0.0: no "-0.00"
 
 
 def robot_line(r) -> str:
