@@ -91,10 +91,11 @@ def bridge_replay(path: Path) -> int:
     return ingest.stats.frames
 
 
-def timed(fn: Callable[[Path], int], path: Path) -> tuple[float, int]:
-    t0 = time.perf_counter()
+def timed(fn: Callable[[Path], int], path: Path) -> tuple[float, float, int]:
+    """(wall s, CPU s of this process, what fn returned)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     n = fn(path)
-    return time.perf_counter() - t0, n
+    return time.perf_counter() - t0, time.process_time() - c0, n
 
 
 def write_costs(samples: int = 20_000) -> dict[str, float]:
@@ -146,23 +147,28 @@ def main(argv: list[str] | None = None) -> int:
         paths = {"bare read + pymavlink parse": bare_read_parse, "bridge replay (Ingest)": bridge_replay,
                  "mcap library read only": bare_read, "bridge raw reader only": raw_walk}
         runs: dict[str, list[float]] = {name: [] for name in paths}
+        cpu: dict[str, list[float]] = {name: [] for name in paths}
         counts: dict[str, int] = {}
         for _ in range(args.repeats):
             for name, fn in paths.items():
-                dt, counts[name] = timed(fn, path)
+                dt, dc, counts[name] = timed(fn, path)
                 runs[name].append(dt)
+                cpu[name].append(dc)
 
     med = {name: statistics.median(v) for name, v in runs.items()}
+    med_cpu = {name: statistics.median(v) for name, v in cpu.items()}
     frames = counts["bare read + pymavlink parse"]
     print(f"\nreplay of {duration_s / 3600:g} h x {args.vehicles} vehicles ({counts['bridge raw reader only']} "
-          f"datagrams, {frames} frames), median of {args.repeats} runs, wall clock:")
+          f"datagrams, {frames} frames), median of {args.repeats} runs, wall clock (and CPU time):")
     for name, dt in med.items():
-        print(f"  {name:30s} {dt:7.2f} s  {frames / dt / 1e3:7.1f} k frames/s  {duration_s / dt:7.0f}x real time")
+        print(f"  {name:30s} {dt:7.2f} s ({med_cpu[name]:6.2f} s CPU)  {frames / dt / 1e3:7.1f} k frames/s  "
+              f"{duration_s / dt:7.0f}x real time")
     if counts["bridge replay (Ingest)"] != frames:
         print(f"  (the bridge decoded {counts['bridge replay (Ingest)']} frames, pymavlink {frames})")
     ratio = med["bridge replay (Ingest)"] / med["bare read + pymavlink parse"]
     speed = duration_s / med["bridge replay (Ingest)"]
-    print(f"  replay / bare = {ratio:.2f} (target <= 1.5); replay speed {speed:.0f}x real time (target >= 200)")
+    print(f"  replay / bare = {ratio:.2f} (target <= 1.5); replay speed {speed:.0f}x real time (target >= 200), "
+          f"{duration_s / med_cpu['bridge replay (Ingest)']:.0f}x per CPU-second")
     print("\nMCAP write cost (µs per message):")
     for name, us in write_costs().items():
         print(f"  {name:30s} {us:6.2f}")

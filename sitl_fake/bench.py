@@ -9,7 +9,8 @@ the API streams all go to one port (`api_ports=1`), which costs the same as ten 
 CPU share = process CPU time / wall time while the simulator runs (the bench's own thread only
 sleeps). The speed-up ladder asks for increasing speed-ups and reports what was achieved
 (simulated seconds per wall second); "max" runs the loop flat out. The packing baseline packs the
-same message mix with pymavlink's own pack(), in the same run.
+same message mix with pymavlink's own pack(), in the same run. On a shared machine "max" is capped by
+the CPU the process gets; simulated seconds per CPU-second is the figure load does not cap.
 """
 from __future__ import annotations
 
@@ -52,7 +53,8 @@ def measure(vehicles: int, speedup: float, seconds: float, warmup: float = 1.0) 
             sent, dgrams = after.messages_sent - before.messages_sent, after.datagrams_sent - before.datagrams_sent
         finally:
             sitl.stop()
-    return {"speedup": sim / wall, "cpu": cpu / wall, "msg_per_s": sent / wall, "datagrams_per_s": dgrams / wall}
+    return {"speedup": sim / wall, "cpu": cpu / wall, "msg_per_s": sent / wall, "datagrams_per_s": dgrams / wall,
+            "sim_per_cpu": sim / cpu if cpu > 0 else math.inf}
 
 
 def packing_cost(n: int = 20_000) -> tuple[float, float]:
@@ -108,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
             best = max(best, r["speedup"])
             label = "max" if math.isinf(asked) else f"{asked:g}x"
             print(f"{vehicles} vehicles, asked {label:>4}: achieved {r['speedup']:7.1f}x, CPU {100 * r['cpu']:5.1f} %, "
-                  f"{r['msg_per_s']:8.0f} msg/s, {r['datagrams_per_s']:7.0f} datagrams/s")
+                  f"{r['msg_per_s']:8.0f} msg/s, {r['datagrams_per_s']:7.0f} datagrams/s, "
+                  f"{r['sim_per_cpu']:6.0f} simulated s per CPU-second")
         print(f"{vehicles} vehicles: highest speed-up reached {best:.1f}x" + (" (target >= 50x)" if vehicles == 6 else ""))
     print(f"load average {os.getloadavg()[0]:.2f} at end (the machine is shared: figures are noisy)")
     return 0

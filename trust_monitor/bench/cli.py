@@ -35,10 +35,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "simulated operators, for the paper's method and the improved default; write results.md\n"
         "and PNG plots. A run is one simulated participant and seed; every method in a run sees\n"
         "the same data, so methods and settings compare paired.")
-    parser.epilog = ("examples:\n  trust-monitor bench --quick                 # CI-sized, under two minutes\n"
+    parser.epilog = ("examples:\n  trust-monitor bench --quick                 # CI-sized: 4 runs instead of 50\n"
                      "  trust-monitor bench --runs 30 --out logs/b30  # 30 runs into logs/b30/")
     parser.add_argument("--quick", action="store_true",
-                        help="CI-sized run: 4 runs, 500 test items, 300 KS simulations, short curves (< 2 min)")
+                        help="CI-sized run: 4 runs, 500 test items, 300 KS simulations, short curves")
     parser.add_argument("--out", type=Path, metavar="DIR", help="results folder (default: logs/bench_<timestamp>)")
     parser.add_argument("--runs", type=_positive, metavar="N",
                         help=f"runs per setting, participant × seed (default {FULL['runs']}; {QUICK['runs']} with --quick)")
