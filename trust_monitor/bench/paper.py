@@ -26,7 +26,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "simulated operators, for the paper's method and the improved default; write results.md\n"
         "and PNG plots. A run is one simulated participant and seed; every method in a run sees\n"
         "the same data, so methods and settings compare paired.")
-    parser.epilog = ("examples:\n  trust-monitor bench --quick                 # CI-sized, under two minutes\n"
+    parser.epilog = ("examples:\n  trust-monitor bench --quick                 # CI-sized: 4 runs instead of 50\n"
                      "  trust-monitor bench --runs 30 --out logs/b30  # 30 runs into logs/b30/\n"
                      "  trust-monitor bench uncertainty --quick     # another benchmark (see BENCHMARK)")
     add_run_options(parser, quick="CI-sized run: 4 runs, 500 test items, 300 KS simulations, short curves (< 2 min)",
