@@ -441,6 +441,11 @@ class STLModel:
         return np.zeros((0, len(self.features))) if self._ratings is None else self._ratings.psi
 
     @property
+    def labelled_levels(self) -> np.ndarray:
+        """(N,) the levels of :attr:`labelled_psi`."""
+        return np.zeros(0) if self._ratings is None else self._ratings.levels
+
+    @property
     def version(self) -> str:
         """A short digest of the feature set, method and weights: names the model in trust records
         and in the provenance of feedback."""

@@ -14,6 +14,7 @@ on the robots' last known hop grid: a lost ground link is escalated as ``link_lo
 """
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 from bridge.ingest import Ingest
@@ -32,7 +33,10 @@ class TrustMonitor:
         self.questions = QuestionPicker(model, questions)
         self.sinks = list(sinks)
         self.latest: dict[int, TrustRecord] = {}  # sysid -> its last record
+        self.latest_scored: dict[int, TrustRecord] = {}  # sysid -> its last record with a trust value
         self.last_hop: float | None = None
+        # the ingest thread scores under it; the operator's console reads and resolves under it
+        self.lock = threading.RLock()
 
     @property
     def model(self):
@@ -40,18 +44,21 @@ class TrustMonitor:
 
     def set_model(self, model) -> None:
         """Score with a retrained model from the next hop on (same feature set)."""
-        self.scorer.set_model(model)
-        self.questions.model = model
+        with self.lock:
+            self.scorer.set_model(model)
+            self.questions.model = model
 
     # ---- Ingest hooks
 
     def on_hop(self, t_end: float, windows) -> None:
-        self.scorer.on_hop(t_end, windows)
+        with self.lock:
+            self.scorer.on_hop(t_end, windows)
 
     def on_robot(self, sysid: int, event: str) -> None:
         if event == "stale" and self.last_hop is not None and \
                 all(r.link.stale for r in self.ingest.robots.values()):
-            self.scorer.on_hop(self.last_hop + self.ingest.config.hop_s, [])
+            with self.lock:
+                self.scorer.on_hop(self.last_hop + self.ingest.config.hop_s, [])
 
     # ---- the pipeline
 
@@ -59,6 +66,8 @@ class TrustMonitor:
         self.last_hop = t
         for r in records:
             self.latest[r.sysid] = r
+            if r.scored:
+                self.latest_scored[r.sysid] = r
         events = self.policy.on_hop(t, records, now=self.ingest.team_now_s)
         expired = self.questions.expire(t)
         asked = self.questions.on_hop(t, records, set(self.policy.open))
@@ -72,12 +81,13 @@ class TrustMonitor:
                 _call(sink, "on_question", q)
 
     def resolve(self, sysid: int) -> dict | None:
-        """The operator closes a robot's escalation (at the latest hop's team time)."""
-        event = self.policy.resolve(sysid, self.last_hop if self.last_hop is not None else 0.0)
-        if event is not None:
-            for sink in self.sinks:
-                _call(sink, "on_escalation", event)
-        return event
+        """The operator closes a robot's escalation (at the team's latest time)."""
+        with self.lock:
+            event = self.policy.resolve(sysid, max(self.ingest.team_now_s, self.last_hop or 0.0))
+            if event is not None:
+                for sink in self.sinks:
+                    _call(sink, "on_escalation", event)
+            return event
 
 
 def _call(sink, hook: str, *args) -> None:

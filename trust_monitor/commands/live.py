@@ -3,33 +3,47 @@
 With no arguments it starts the bundled fake SITL (six vehicles) with two faults, so there is
 something to see (uav2 stalls at 30 s, uav5's heading goes erratic at 40 s; `--fault` replaces them,
 `--fault none` flies a healthy team), scores every robot's 10 s window once a second with the trust
-model (the bundled one, or `--model`), escalates the robots whose trust is confidently low, whose
-link is lost or whose battery is critical, and prints each escalation as it opens and closes plus a
-per-robot line every few seconds. Everything is recorded in one MCAP file (`--out`, default
-logs/run-<time>.mcap: raw MAVLink, states, trust, escalations, questions); the simulator's ground
-truth goes beside it (<run>.truth.jsonl). `--connect URL` (repeatable) watches real vehicles or a
-PX4/ArduPilot SITL instead. Ctrl-C, SIGTERM or the end of `--duration` finish the file cleanly.
+model (the bundled one, or `--model`), and escalates the robots whose trust is confidently low, whose
+link is lost or whose battery is critical; uncertain robots become a few budgeted questions.
+
+The operator answers at a terminal prompt (`help` lists the commands: rate, prefer, answer, hold, rtl,
+land, resume, ack, resolve, why, undo, quit); when stdin is not a terminal its lines are the commands
+(`printf 'hold 3\\nrate 3 1\\n' | trust-monitor live --duration 60`), and `--no-prompt` only
+monitors. Ratings, preferences and answers go to the feedback store (`--feedback`) before they are
+acknowledged; `--retrain` retrains the model on them as they come and swaps it in.
+
+Everything is recorded in one MCAP file (`--out`, default logs/run-<time>.mcap: raw MAVLink, states,
+trust, escalations, questions, operator feedback) and shown in Rerun (`--rerun`: the viewer when
+there is a display, else saved beside the MCAP as <run>.rrd); the simulator's ground truth goes
+beside it (<run>.truth.jsonl). `--connect URL` (repeatable) watches real vehicles or a PX4/ArduPilot
+SITL instead. Ctrl-C, SIGTERM, `quit` or the end of `--duration` finish the files cleanly.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
-import time
+import threading
 from pathlib import Path
 
+import trust_monitor.views  # noqa: F401  (first: it silences Rerun's Rust-side log lines)
 from bridge.commands import UsageError, add_signing_arguments, command
 from bridge.commands.record import RecordingSession, check_run_arguments
 from bridge.ingest import IngestConfig
 from bridge.links import LinkError
 from bridge.mcap_log import default_log_path
+from bridge.state import TeamFrame
 from sitl_fake.faults import FaultSpec
 from trust_monitor.default_model import load_model
+from trust_monitor.feedback import FeedbackStore
 from trust_monitor.monitor import McapSink, TrustMonitor
-from trust_monitor.scoring import TrustRecord
+from trust_monitor.operator.console import (FEEDBACK_SCHEMA, FEEDBACK_TOPIC, add_operator_arguments,
+                                            operator_options, run_operator)
+from trust_monitor.operator.live_monitor import LiveMonitor, Retrainer
 from trust_monitor.summary import RunSummary
+from trust_monitor.views.sinks import add_rerun_arguments, open_view
 
 DEFAULT_FAULTS = ("2:stall@30", "5:erratic_heading@40")
-_STATUS_EVERY_S = 5.0
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +55,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds (default: Ctrl-C)")
     parser.add_argument("--model", type=Path, metavar="M", help="a model file (default: the bundled model)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="MCAP file to write (default: logs/run-<time>.mcap)")
-    parser.add_argument("--no-prompt", action="store_true", help="no operator input (the monitor only prints)")
+    parser.add_argument("--retrain", action="store_true",
+                        help="retrain the model on new feedback as it comes, off the scoring thread, and swap it in")
+    add_operator_arguments(parser)
+    add_rerun_arguments(parser)
     add_signing_arguments(parser)
     sitl = parser.add_argument_group("bundled fake SITL (only without --connect)")
     sitl.add_argument("--vehicles", type=int, default=6, help="vehicles to simulate (default %(default)s)")
@@ -69,49 +86,48 @@ def fault_args(specs: list[str], vehicles: int) -> tuple[str, ...]:
     return tuple(out)
 
 
-class Console:
-    """A monitor sink for the terminal: escalations as they open and close, questions, and a line
-    per robot every few seconds. Times are team time since the first hop."""
+class ViewSink:
+    """Monitor sink feeding the Rerun view: each hop's records with the robots' states, escalations and
+    questions; the fake SITL's planned route once its truth file says it."""
 
-    def __init__(self, out=sys.stdout, every_s: float = _STATUS_EVERY_S):
-        self.out = out
-        self.every_s = every_s
-        self.t0: float | None = None
-        self._next = time.monotonic() + every_s
+    def __init__(self, view, ingest, truth: Path | None):
+        self.view, self.ingest, self.truth = view, ingest, truth
+        self._planned = truth is None
 
-    def _t(self, t: float) -> str:
-        if self.t0 is None:
-            self.t0 = t
-        return f"[{t - self.t0:7.1f} s]"
+    def on_trust(self, t: float, records) -> None:
+        if not self._planned:
+            self._plan()
+        self.view.on_hop(t, [r.to_json() for r in records], self.ingest.robots)
 
-    def on_trust(self, t: float, records: list[TrustRecord]) -> None:
-        stamp = self._t(t)
-        if time.monotonic() < self._next:
+    def on_escalation(self, event: dict) -> None:
+        self.view.on_escalation(event)
+
+    def on_question(self, question: dict) -> None:
+        self.view.on_question(question)
+
+    def _plan(self) -> None:
+        """The truth file's route and targets (NED about vehicle 1's home), moved into the bridge's team
+        frame (about the first home it heard) through latitude and longitude."""
+        team = self.ingest.team
+        try:
+            with self.truth.open(encoding="utf-8") as f:
+                start = json.loads(f.readline())
+            truth_frame = TeamFrame(tuple(start["origin"][k] for k in ("lat", "lon", "alt")))
+            down = -float(start["scenario"]["altitude_m"])
+            homes = [u["home_ned"] for u in start["units"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            return  # not written yet (or not ours): the next hop tries again
+        if team.origin is None:
             return
-        self._next = time.monotonic() + self.every_s
-        print(f"{stamp} " + "  ".join(_robot_cell(r) for r in records), file=self.out, flush=True)
+        self._planned = True
 
-    def on_escalation(self, e: dict) -> None:
-        if e["event"] == "open":
-            trust = "" if e["trust"] is None else f" trust {e['trust']:+.2f}"
-            driver = f", driver {e['driver']}" if e.get("driver") else ""
-            print(f"{self._t(e['opened_t'])} ESCALATION #{e['id']} uav{e['sysid']}: {e['reason']}{trust}{driver}",
-                  file=self.out, flush=True)
-        else:
-            print(f"{self._t(e['closed_t'])} closed #{e['id']} uav{e['sysid']} {e['reason']}: {e['how']} after "
-                  f"{e['closed_t'] - e['opened_t']:.0f} s", file=self.out, flush=True)
+        def to_team(n: float, e: float, d: float) -> list[float]:
+            return list(team.ned(*truth_frame.lla(n, e, d)))
 
-    def on_question(self, q: dict) -> None:
-        robots = " and ".join(f"uav{s}" for s in q["sysids"])
-        ask = f"rate {robots}'s last 10 s (1-5)" if q["kind"] == "rate" else f"which did you trust more, {robots}?"
-        print(f"{self._t(q['t'])} Q{q['id']}: {ask}", file=self.out, flush=True)
-
-
-def _robot_cell(r: TrustRecord) -> str:
-    if r.trust is None:
-        return f"uav{r.sysid} {r.state:>9}"
-    flag = "!" if r.upper is not None and r.upper < -0.25 else " "
-    return f"uav{r.sysid} {r.trust:+.2f}{flag}{'' if r.state == 'flying' else ' ' + r.state}"
+        route = [to_team(p[0], p[1], down) for p in start.get("route_ned", [])]
+        targets = [to_team(p[0], p[1], down) for p in start.get("targets_ned", [])]
+        home = to_team(*(sum(c) / len(homes) for c in zip(*homes))) if homes else None
+        self.view.set_plan(route, targets, home, origin_lla=team.origin)
 
 
 @command
@@ -126,29 +142,56 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     out = args.out or default_log_path()
-    sitl_args = faults if args.connect else faults + ("--truth", str(out.with_suffix(".truth.jsonl")))
-    console, summary = Console(), RunSummary()
+    truth = None if args.connect else out.with_suffix(".truth.jsonl")
+    sitl_args = faults if truth is None else faults + ("--truth", str(truth))
+    args.feedback.parent.mkdir(parents=True, exist_ok=True)
+    store = FeedbackStore(args.feedback)
+    view = open_view(args.rerun, args.rrd or out.with_suffix(".rrd"))
+    summary, result, done = RunSummary(), {}, threading.Event()
     try:
         with RecordingSession(args, out, IngestConfig(**signing), extra_sitl_args=sitl_args) as session:
-            monitor = TrustMonitor(model, session.ingest, [McapSink(session.recorder, session.ingest), summary,
-                                                           console])
-            session.ingest.listeners.append(monitor)
+            ingest, recorder = session.ingest, session.recorder
+            recorder.add_topic(FEEDBACK_TOPIC, FEEDBACK_SCHEMA, "trust_monitor.OperatorFeedback")
+            sinks = [McapSink(recorder, ingest), summary] + ([ViewSink(view, ingest, truth)] if view else [])
+            monitor = TrustMonitor(model, ingest, sinks)
+            ingest.listeners.append(monitor)
+            retrainer = Retrainer(monitor, args.feedback) if args.retrain else None
             source = ", ".join(session.links.links) if args.connect else \
                 f"the bundled fake SITL ({args.vehicles} vehicles at {args.speedup:g}x; faults " \
                 f"{' '.join(faults[1::2]) or 'none'})"
             print(f"watching {source} with model {model.version}; recording to {out} (Ctrl-C to stop)",
-                  file=sys.stderr)
-            run_summary, why = session.run(args.duration)
-            session.ingest.finish()  # the last windows are scored too, as a replay of the file scores them
-            recorder = session.recorder
+                  file=sys.stderr, flush=True)
+
+            def ingest_loop() -> None:
+                try:
+                    result["summary"], result["why"] = session.run(args.duration)
+                    ingest.finish()  # the last windows are scored too, as a replay of the file scores them
+                except BaseException as err:  # reported by the main thread
+                    result["error"] = err
+                finally:
+                    done.set()
+
+            worker = threading.Thread(target=ingest_loop, name="ingest", daemon=True)
+            worker.start()
+            run_operator(LiveMonitor(monitor, session.guidance, str(out), retrainer), store, recorder.write,
+                         stop=done, on_event=view.on_event if view else None, **operator_options(args))
+            if not done.is_set():
+                session.stop.set("quit")  # the operator quit: end the ingest loop
+            worker.join()
+            if "error" in result:
+                raise result["error"]
     except LinkError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    print(summary.render(console.t0))
-    print(f"{out}: {run_summary.seconds:.1f} s, {len(session.ingest.robots)} robots; stopped by {why}. "
-          f"Re-score it with: trust-monitor replay {out}", file=sys.stderr)
-    if recorder.error is not None:
-        print(f"error: {out}: {recorder.error.strerror or recorder.error}; {recorder.dropped} messages "
-              "not written", file=sys.stderr)
+    finally:
+        if view is not None:
+            view.close()
+        store.close()
+    print(summary.render())
+    print(f"{out}: {result['summary'].seconds:.1f} s, {len(session.ingest.robots)} robots; stopped by "
+          f"{result['why']}. Re-score it with: trust-monitor replay {out}", file=sys.stderr)
+    if session.recorder.error is not None:
+        print(f"error: {out}: {session.recorder.error.strerror or session.recorder.error}; "
+              f"{session.recorder.dropped} messages not written", file=sys.stderr)
         return 1
     return 1 if session.sitl_failed else 0
