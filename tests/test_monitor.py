@@ -165,14 +165,15 @@ def json_topics(path: Path) -> dict[str, list[dict]]:
 @pytest.fixture(scope="module")
 def live_log(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     out = tmp_path_factory.mktemp("live") / "run.mcap"
-    proc = tm("live", "--duration", "12", "--speedup", "10", "--no-prompt", "--out", out)
+    proc = tm("live", "--duration", "12", "--speedup", "10", "--no-prompt", "--rerun", "off", "--out", out,
+              "--feedback", out.with_suffix(".sqlite"))
     return out, proc
 
 
 def test_live_escalates_the_default_faults_and_records_everything(live_log):
     out, proc = live_log
     assert proc.returncode == 0, proc.stderr
-    assert "ESCALATION" in proc.stdout and "uav2: low_trust" in proc.stdout and "uav5: low_trust" in proc.stdout
+    assert "ESCALATION uav2 low_trust" in proc.stdout and "ESCALATION uav5 low_trust" in proc.stdout
     topics = json_topics(out)
     opened = {(e["sysid"], e["reason"]) for e in topics["/trust/escalations"] if e["event"] == "open"}
     assert opened == {(2, "low_trust"), (5, "low_trust")}
