@@ -31,15 +31,22 @@ DEFAULT_CARD = MODEL_DIR / "default.json"
 TRUST_FAULTS = ("drift", "erratic_heading", "speed_surge", "stall", "gps_glitch")
 
 
+class ModelFileError(OSError):
+    """A model file that is missing or cannot be read: the commands' one-line runtime error (exit 1)."""
+
+
 def load_model(path: Path | None = None):
-    """The model at `path`, or the bundled one; ValueError with one line if it cannot be read."""
+    """The model at `path`, or the bundled one; ModelFileError with one line if it cannot be read."""
     from trust_monitor.model import STLModel
 
     path = DEFAULT_MODEL if path is None else Path(path)
     if not path.is_file():
         hint = " (re-create it with: python -m trust_monitor.default_model)" if path == DEFAULT_MODEL else ""
-        raise ValueError(f"no model file at {path}{hint}")
-    return STLModel.load(path)
+        raise ModelFileError(f"no model file at {path}{hint}")
+    try:
+        return STLModel.load(path)
+    except ValueError as err:
+        raise ModelFileError(str(err)) from None
 
 
 # ---------------------------------------------------------------- data: flown windows

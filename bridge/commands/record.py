@@ -44,16 +44,23 @@ _SITL_PORT_SLOTS = 10  # the fake SITL's vehicles above 9 share the 10th API por
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.description = __doc__
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    add_run_arguments(parser)
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> argparse._ArgumentGroup:
+    """What `record` and `live` take alike: --connect, --duration, --out, signing, and the bundled fake
+    SITL's --vehicles, --speedup, --seed (the group is returned, for more of its options)."""
     parser.add_argument("--connect", action="append", metavar="URL", default=[],
                         help="a mavutil connection string (udpin:0.0.0.0:14540, tcp:HOST:PORT, a serial "
                              "device, a .tlog/.mcap file); repeat for several links. Default: the fake SITL")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds (default: until Ctrl-C)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="MCAP file to write (default: logs/run-<time>.mcap)")
     add_signing_arguments(parser)
     sitl = parser.add_argument_group("bundled fake SITL (only without --connect)")
     sitl.add_argument("--vehicles", type=int, default=6, help="vehicles to simulate (default %(default)s)")
     sitl.add_argument("--speedup", type=float, default=1.0, help="simulation speed, x real time (default %(default)s)")
     sitl.add_argument("--seed", type=int, default=0, help="scenario seed (default %(default)s)")
+    return sitl
 
 
 @dataclass

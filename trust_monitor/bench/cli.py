@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from bridge.commands import command
+
 # name -> module; the first is the default
 BENCHMARKS: dict[str, str] = {
     "paper": "trust_monitor.bench.paper",
@@ -28,5 +30,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
         module.configure(sub.add_parser(name, help=module.HELP, description=module.HELP))
 
 
+@command
 def run(args: argparse.Namespace) -> int:
     return importlib.import_module(BENCHMARKS[args.benchmark or DEFAULT]).run(args)

@@ -355,11 +355,7 @@ def render(r: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     n, tune_n, seconds = (12, 6, 300.0) if args.quick else (args.flights, args.tune_flights, args.seconds)
-    try:
-        model = load_model(args.model)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    model = load_model(args.model)
     t0 = time.perf_counter()
     test = fly_all(range(args.seed, args.seed + n), seconds, args.speedup, model, "test flights")
     tune = fly_all(range(args.seed + 1000, args.seed + 1000 + tune_n), seconds, args.speedup, model, "tuning flights")

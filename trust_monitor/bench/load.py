@@ -129,11 +129,7 @@ def replays(minutes: float, repeats: int, model) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     seconds, minutes, repeats = (20.0, 10.0, 1) if args.quick else (args.seconds, args.minutes, args.repeats)
-    try:
-        model = load_model(args.model)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    model = load_model(args.model)
     print(f"live: {args.vehicles} fake vehicles at 1x, {args.warmup:g} s warm-up, {seconds:g} s measured ...",
           file=sys.stderr)
     lv = live(args.vehicles, seconds, args.warmup, model)

@@ -27,8 +27,8 @@ import threading
 from pathlib import Path
 
 import trust_monitor.views  # noqa: F401  (first: it silences Rerun's Rust-side log lines)
-from bridge.commands import UsageError, add_signing_arguments, command
-from bridge.commands.record import RecordingSession, check_run_arguments
+from bridge.commands import UsageError, command
+from bridge.commands.record import RecordingSession, add_run_arguments, check_run_arguments
 from bridge.ingest import IngestConfig
 from bridge.links import LinkError
 from bridge.mcap_log import default_log_path
@@ -49,24 +49,15 @@ DEFAULT_FAULTS = ("2:stall@30", "5:erratic_heading@40")
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.description = __doc__
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--connect", action="append", metavar="URL", default=[],
-                        help="a mavutil connection string (udpin:0.0.0.0:14540, tcp:HOST:PORT, a serial device, "
-                             "a .tlog/.mcap file); repeat for several links. Default: the bundled fake SITL")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds (default: Ctrl-C)")
+    sitl = add_run_arguments(parser)
+    sitl.add_argument("--fault", action="append", metavar="SPEC", default=[],
+                      help="SYSID:KIND@ONSET[:MAGNITUDE][+DURATION] as sitl-fake takes it (repeatable; replaces "
+                           f"the default faults {' '.join(DEFAULT_FAULTS)}; 'none' for a healthy team)")
     parser.add_argument("--model", type=Path, metavar="M", help="a model file (default: the bundled model)")
-    parser.add_argument("--out", type=Path, metavar="FILE", help="MCAP file to write (default: logs/run-<time>.mcap)")
     parser.add_argument("--retrain", action="store_true",
                         help="retrain the model on new feedback as it comes, off the scoring thread, and swap it in")
     add_operator_arguments(parser)
     add_rerun_arguments(parser)
-    add_signing_arguments(parser)
-    sitl = parser.add_argument_group("bundled fake SITL (only without --connect)")
-    sitl.add_argument("--vehicles", type=int, default=6, help="vehicles to simulate (default %(default)s)")
-    sitl.add_argument("--speedup", type=float, default=1.0, help="simulation speed, x real time (default %(default)s)")
-    sitl.add_argument("--seed", type=int, default=0, help="scenario seed (default %(default)s)")
-    sitl.add_argument("--fault", action="append", metavar="SPEC", default=[],
-                      help="SYSID:KIND@ONSET[:MAGNITUDE][+DURATION] as sitl-fake takes it (repeatable; replaces "
-                           f"the default faults {' '.join(DEFAULT_FAULTS)}; 'none' for a healthy team)")
 
 
 def fault_args(specs: list[str], vehicles: int) -> tuple[str, ...]:
@@ -136,11 +127,7 @@ def run(args: argparse.Namespace) -> int:
     if args.connect and args.fault:
         raise UsageError("--fault is for the bundled fake SITL; it cannot be used with --connect")
     faults = () if args.connect else fault_args(args.fault, args.vehicles)
-    try:
-        model = load_model(args.model)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    model = load_model(args.model)
     out = args.out or default_log_path()
     truth = None if args.connect else out.with_suffix(".truth.jsonl")
     sitl_args = faults if truth is None else faults + ("--truth", str(truth))

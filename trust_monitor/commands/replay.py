@@ -99,11 +99,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--out must not be the log being replayed")
     config = IngestConfig(**signing_options(args, live=False))
     open_log(args.log)  # a missing file, or one that is no log, is the first thing to say
-    try:
-        model = load_model(args.model)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    model = load_model(args.model)
     out.parent.mkdir(parents=True, exist_ok=True)
     summary, ingest, result = rescore(args.log, out, model, config, progress=sys.stderr.isatty() and not args.json)
     report = summary.to_json()
