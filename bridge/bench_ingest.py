@@ -1,7 +1,7 @@
 """Benchmark of bridge ingest (decode + state + windows): CPU against a bare parse, and live latency.
 
     python -m bridge.bench_ingest [--vehicles 6] [--seconds 120] [--repeats 5] [--tlog FILE]
-                                  [--live-vehicles 100] [--live-seconds 20] [--stagger-ms 0 7]
+                                  [--live-vehicles 100] [--live-seconds 20] [--stagger-ms 0 7] [--no-live]
 
 Prints, from one run:
 
@@ -15,9 +15,10 @@ Prints, from one run:
    them with a LinkSet and feeds an Ingest. Prints the CPU share of this process (CPU-seconds per
    second, 1.0 = one core) and the latency from the kernel's receive time of a frame (SO_TIMESTAMPNS
    on the receiving sockets, Linux) to the window it completes being available to listeners,
-   p50/p99, and the part of it spent before `read` returned the datagram. Run twice: vehicles sampled at the same
-   instants (a simulator's lockstep; the team's positions are interpolated once per instant), and
-   with staggered sample instants (independent vehicles; every robot's instants are interpolated).
+   p50/p99, and the part of it spent before `read` returned the datagram. Run twice: vehicles
+   sampled at the same instants (a simulator's lockstep; the team's positions are interpolated once
+   per instant), and with staggered sample instants (independent vehicles; every robot's instants
+   are interpolated).
 
 The traffic is `bridge.synthetic.team_stream` (pymavlink-encoded, PX4-like stream rates).
 """
@@ -186,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--live-seconds", type=float, default=20.0)
     ap.add_argument("--stagger-ms", type=int, nargs="+", default=[0, 7],
                     help="live runs with vehicle i's samples shifted by i*N ms (0: lockstep, as in a simulator)")
+    ap.add_argument("--no-live", action="store_true", help="only the rate comparison (1.)")
     args = ap.parse_args(argv)
     if min(args.vehicles, args.repeats, args.live_vehicles) < 1 or min(args.seconds, args.live_seconds) <= 0:
         ap.error("counts and durations must be positive")
@@ -196,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
           "figures are noisy on a shared machine)")
     try:
         bench_rate(args.vehicles, args.seconds, args.repeats, args.tlog)
-        for stagger in args.stagger_ms:
+        for stagger in [] if args.no_live else args.stagger_ms:
             bench_live(args.live_vehicles, args.live_seconds, stagger)
     except ValueError as e:  # a file that is not a tlog; no kernel receive times
         print(f"bench_ingest: {e}", file=sys.stderr)
