@@ -48,6 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--minutes", type=float, default=60.0, help="recording to replay (default %(default)s)")
     parser.add_argument("--repeats", type=int, default=3, help="replay repeats (default %(default)s)")
     parser.add_argument("--model", type=Path, help="model file (default: the bundled model)")
+    parser.add_argument("--no-record", action="store_true",
+                        help="live without the MCAP recorder: what scoring alone adds to the bridge")
 
 
 class _Latency:
@@ -65,7 +67,7 @@ class _Latency:
             self.records += len(records)
 
 
-def live(vehicles: int, seconds: float, warmup: float, model) -> dict:
+def live(vehicles: int, seconds: float, warmup: float, model, record: bool = True) -> dict:
     ports = min(vehicles, 10)
     probe_base, probe = open_port_block(ports)  # find a free block, then reopen it with kernel time stamps
     for link in probe:
@@ -78,8 +80,10 @@ def live(vehicles: int, seconds: float, warmup: float, model) -> dict:
     ingest = Ingest(IngestConfig())
     latency = _Latency(ingest)
     with tempfile.TemporaryDirectory() as tmp, Recorder(Path(tmp) / "live.mcap") as recorder:
-        ingest.listeners += [recorder, Guidance(Sender(links, on_tx=recorder.write_raw), ingest.robots)]
-        ingest.listeners.append(TrustMonitor(model, ingest, [McapSink(recorder, ingest), latency]))
+        sinks = [McapSink(recorder, ingest)] if record else []
+        ingest.listeners += ([recorder] if record else []) + [Guidance(Sender(links, on_tx=recorder.write_raw),
+                                                                       ingest.robots)]
+        ingest.listeners.append(TrustMonitor(model, ingest, [*sinks, latency]))
         t_end_warm = time.monotonic() + warmup
         cpu0 = wall0 = drops0 = None
         try:
@@ -92,7 +96,8 @@ def live(vehicles: int, seconds: float, warmup: float, model) -> dict:
                     break
                 chunks = links.read(0.1)
                 for c in chunks:
-                    recorder.write_raw(c)
+                    if record:
+                        recorder.write_raw(c)
                     ingest.feed(c)
                 if not chunks:
                     ingest.tick(time.time_ns())
@@ -132,11 +137,12 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     print(f"live: {args.vehicles} fake vehicles at 1x, {args.warmup:g} s warm-up, {seconds:g} s measured ...",
           file=sys.stderr)
-    lv = live(args.vehicles, seconds, args.warmup, model)
+    lv = live(args.vehicles, seconds, args.warmup, model, record=not args.no_record)
     print(f"replay: a {minutes:g}-minute six-vehicle recording, {repeats} repeat(s) ...", file=sys.stderr)
     rp = replays(minutes, repeats, model)
     print(f"| figure | measured | target |\n|---|---|---|\n"
-          f"| {lv['vehicles']} vehicles live at 1x: this process (bridge + recorder + scoring + policy), share "
+          f"| {lv['vehicles']} vehicles live at 1x: this process (bridge + {'' if args.no_record else 'recorder + '}"
+          f"scoring + policy), share "
           f"of one core | {lv['cpu_share']:.1%} ({lv['robots']} robots, {lv['hops']} hops) | one core |\n"
           f"| frame -> trust record, from the kernel's receive time, p50 / p99 | {lv['latency_p50_ms']:.1f} / "
           f"{lv['latency_p99_ms']:.1f} ms | p99 < 50 ms |\n"

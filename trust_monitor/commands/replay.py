@@ -2,9 +2,9 @@
 
 Feeds an MCAP recording or a .tlog through the same pipeline as `live` (bridge ingest -> per-robot
 features -> the trust model -> the escalation policy and the question budget) as fast as it reads,
-and writes a new MCAP file: the raw frames as recorded (/mavlink/rx, /mavlink/tx), the robots'
-state and position, and the trust (/uav{N}/trust), escalation (/trust/escalations) and question
-(/trust/questions) topics. Then prints, per robot, the time spent at each trust level and the
+and writes a new MCAP file: the raw frames as recorded (/mavlink/rx, /mavlink/tx) and the trust
+(/uav{N}/trust), escalation (/trust/escalations) and question (/trust/questions) topics (the robots'
+state and position are in the original; `--states` writes them again, at about twice the cost). Then prints, per robot, the time spent at each trust level and the
 escalations with their reason and open/close times. A replay of a live run's own log gives the live
 run's trust records and escalations.
 
@@ -40,6 +40,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the re-scored recording (default: logs/<LOG name>.replay.mcap)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of tables")
+    parser.add_argument("--states", action="store_true",
+                        help="also write /uav{N}/state and /uav{N}/location (5 Hz a robot), as record does")
     add_signing_arguments(parser)
 
 
@@ -67,8 +69,8 @@ class _Progress:
             self.bar.close()
 
 
-def rescore(log: Path, out: Path, model, config: IngestConfig = IngestConfig(), progress: bool = False
-            ) -> tuple[RunSummary, Ingest, object]:
+def rescore(log: Path, out: Path, model, config: IngestConfig = IngestConfig(), progress: bool = False,
+            states: bool = False) -> tuple[RunSummary, Ingest, object]:
     """Replay `log` through the trust pipeline into a new recording at `out`; (summary, ingest, result)."""
     reader = open_log(log)
     ingest = Ingest(config)
@@ -77,7 +79,7 @@ def rescore(log: Path, out: Path, model, config: IngestConfig = IngestConfig(), 
     with Recorder(out, metadata={"replay_of": str(log), "command": " ".join(sys.argv)},
                   clock=lambda: ingest.now_ns) as recorder:
         monitor = TrustMonitor(model, ingest, [McapSink(recorder, ingest), summary])
-        ingest.listeners += [recorder, monitor]
+        ingest.listeners += [recorder, monitor] if states else [monitor]
 
         def on_chunk(chunk) -> None:
             recorder.write_raw(chunk)
@@ -101,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
     open_log(args.log)  # a missing file, or one that is no log, is the first thing to say
     model = load_model(args.model)
     out.parent.mkdir(parents=True, exist_ok=True)
-    summary, ingest, result = rescore(args.log, out, model, config, progress=sys.stderr.isatty() and not args.json)
+    summary, ingest, result = rescore(args.log, out, model, config, progress=sys.stderr.isatty() and not args.json,
+                                      states=args.states)
     report = summary.to_json()
     if args.json:
         report.update(file=str(args.log), out=str(out), model=model.version, recorded_s=result.recorded_s,
