@@ -69,6 +69,32 @@ def test_store_is_append_only(tmp_path):
     db.close()
 
 
+def test_a_retraction_withdraws_a_record_from_every_reader(tmp_path):
+    path = tmp_path / "fb.sqlite"
+    with FeedbackStore(path) as store:
+        a = store.append(Rating(ref(0), -1.0, "ana", "m1"))
+        b = store.append(Rating(ref(1), 1.0, "ana", "m1"))
+        c = store.append(Preference(ref(2), ref(3), True, "ana", "m1"))
+        store.retract(a, "ana")
+        store.retract(c, "ana")
+        with pytest.raises(ValueError, match="already withdrawn"):
+            store.retract(a, "ana")
+        with pytest.raises(ValueError, match="no feedback record 99"):
+            store.retract(99, "ana")
+    with FeedbackStore(path) as store:  # on disk, and honoured after a reopen
+        assert store.retracted() == {a, c} and len(store) == 1
+        assert [r.level for r in store.ratings()] == [1.0] and store.preferences() == []
+        assert store.training_levels(NAMES)[1].tolist() == [1.0]
+        assert store.training_preferences(NAMES)[0].shape == (0, 3)
+        assert b not in store.retracted()
+    db = sqlite3.connect(path)  # the retraction is append-only too, and the withdrawn record stays
+    assert db.execute("SELECT COUNT(*) FROM feedback").fetchone()[0] == 3
+    for sql in ("UPDATE retraction SET retracts = 2", "DELETE FROM retraction"):
+        with pytest.raises(sqlite3.DatabaseError, match="append-only"):
+            db.execute(sql)
+    db.close()
+
+
 def test_not_a_store_is_a_clear_error(tmp_path):
     path = tmp_path / "junk.sqlite"
     path.write_bytes(b"this is not sqlite" * 100)

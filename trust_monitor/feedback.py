@@ -8,6 +8,10 @@ DELETE, so the file only grows.
 Each record says which window(s) it is about (:class:`WindowRef`: source log, robot, window start/end,
 the feature values shown), which model version asked, when, and who answered. The store reads back
 into the arrays :class:`trust_monitor.model.STLModel` trains on.
+
+Withdrawing a record (the operator's ``undo``) appends a *retraction* naming it
+(:meth:`FeedbackStore.retract`); every reader leaves retracted records out, so the file still only grows
+and its history (what was said, and withdrawn, when) stays.
 """
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
+from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET, TEAM_SET
 from trust_monitor.levels import level_index
 
 _SCHEMA = """
@@ -40,7 +45,19 @@ CREATE TRIGGER IF NOT EXISTS feedback_no_update BEFORE UPDATE ON feedback
     BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
 CREATE TRIGGER IF NOT EXISTS feedback_no_delete BEFORE DELETE ON feedback
     BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
+-- an operator's `undo`: the record stays, a retraction names it, and the readers leave it out
+CREATE TABLE IF NOT EXISTS retraction (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    recorded_at REAL NOT NULL,
+    who TEXT NOT NULL,
+    retracts INTEGER NOT NULL UNIQUE REFERENCES feedback (id)
+);
+CREATE TRIGGER IF NOT EXISTS retraction_no_update BEFORE UPDATE ON retraction
+    BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
+CREATE TRIGGER IF NOT EXISTS retraction_no_delete BEFORE DELETE ON retraction
+    BEGIN SELECT RAISE(ABORT, 'the feedback store is append-only'); END;
 """
+_IN_FORCE = "id NOT IN (SELECT retracts FROM retraction)"
 
 
 @dataclass(frozen=True)
@@ -52,14 +69,29 @@ class WindowRef:
     t_start: float  # s, team time
     t_end: float
     features: dict[str, float]  # name -> value, as shown to the operator
+    # FeatureSet.id the features were computed with; None (older records): see feature_set_id
+    feature_set: str | None = None
 
     def __post_init__(self) -> None:
         bad = [k for k, v in self.features.items() if not math.isfinite(v)]
         if not self.features or bad:
             raise ValueError(f"a feedback window needs finite features, got {self.features}")
 
+    @property
+    def feature_set_id(self) -> str:
+        """The feature set of this window: as recorded, else inferred from the default feature names
+        (robot 0: the team set, else the robot set), else ``custom:<names>``."""
+        if self.feature_set is not None:
+            return self.feature_set
+        if sorted(self.features) == sorted(DEFAULT_FEATURES):
+            return (TEAM_SET if self.robot == 0 else ROBOT_SET).id
+        return "custom:" + ",".join(sorted(self.features))
+
     def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        doc = asdict(self)
+        if self.feature_set is None:  # records that do not say stay as they were written before
+            del doc["feature_set"]
+        return json.dumps(doc, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "WindowRef":
@@ -129,20 +161,38 @@ class FeedbackStore:
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?)", values)
             return int(cur.lastrowid)
 
-    def __len__(self) -> int:
+    def retract(self, feedback_id: int, who: str, recorded_at: float | None = None) -> int:
+        """Withdraw record `feedback_id` (durably, as `append`); returns the retraction's id. ValueError
+        if there is no such record or it is already withdrawn."""
         with self._lock:
-            return int(self._db.execute("SELECT COUNT(*) FROM feedback").fetchone()[0])
+            if self._db.execute("SELECT 1 FROM feedback WHERE id = ?", (feedback_id,)).fetchone() is None:
+                raise ValueError(f"no feedback record {feedback_id} to withdraw")
+            try:
+                cur = self._db.execute("INSERT INTO retraction (recorded_at, who, retracts) VALUES (?, ?, ?)",
+                                       (time.time() if recorded_at is None else recorded_at, who, feedback_id))
+            except sqlite3.IntegrityError:
+                raise ValueError(f"feedback record {feedback_id} is already withdrawn") from None
+            return int(cur.lastrowid)
+
+    def retracted(self) -> set[int]:
+        """Ids of the withdrawn records."""
+        return {r for (r,) in self._select("SELECT retracts FROM retraction")}
+
+    def __len__(self) -> int:
+        """Records in force (appended and not withdrawn)."""
+        with self._lock:
+            return int(self._db.execute(f"SELECT COUNT(*) FROM feedback WHERE {_IN_FORCE}").fetchone()[0])
 
     def ratings(self) -> list[Rating]:
-        """All ratings, oldest first."""
+        """All ratings in force, oldest first."""
         rows = self._select("SELECT recorded_at, who, model_version, level, p FROM feedback "
-                            "WHERE kind = 'rating' ORDER BY id")
+                            f"WHERE kind = 'rating' AND {_IN_FORCE} ORDER BY id")
         return [Rating(WindowRef.from_json(p), level, who, version, at) for at, who, version, level, p in rows]
 
     def preferences(self) -> list[Preference]:
-        """All preferences, oldest first."""
+        """All preferences in force, oldest first."""
         rows = self._select("SELECT recorded_at, who, model_version, prefer_p, p, q FROM feedback "
-                            "WHERE kind = 'preference' ORDER BY id")
+                            f"WHERE kind = 'preference' AND {_IN_FORCE} ORDER BY id")
         return [Preference(WindowRef.from_json(p), WindowRef.from_json(q), bool(pp), who, version, at)
                 for at, who, version, pp, p, q in rows]
 

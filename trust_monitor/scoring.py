@@ -96,6 +96,25 @@ def robot_state(robot) -> str:
     return "flying" if (robot.mode or "").upper() in TASK_MODES else "commanded"
 
 
+class TaskStates:
+    """Each robot's state at a hop (:func:`robot_state`), with `flying` only once it has flown the task
+    for `settle_s` (taking off and joining the formation, or rejoining after a hold, is not flying the
+    task yet). Ask at every hop, in time order: the settling clock runs on the hops it is asked at."""
+
+    def __init__(self, robots: dict, settle_s: float = 15.0):
+        self.robots = robots
+        self.settle_s = settle_s
+        self._task_since: dict[int, float] = {}  # sysid -> first hop of its current spell in the task
+
+    def state(self, sysid: int, t: float) -> str:
+        state = robot_state(self.robots[sysid])
+        if state != "flying":
+            self._task_since.pop(sysid, None)
+            return state
+        since = self._task_since.setdefault(sysid, t)
+        return "flying" if t - since >= self.settle_s else "commanded"
+
+
 class Scorer:
     """Ingest listener: each hop -> `on_records(t_end, records)`, records in sysid order.
 
@@ -116,8 +135,7 @@ class Scorer:
         self.rows_scored = 0
         self.late = 0  # windows that came after a later record of their robot (dropped)
         self._last_t: dict[int, float] = {}  # sysid -> team time of its latest record
-        self.settle_s = settle_s
-        self._task_since: dict[int, float] = {}  # sysid -> first hop of its current spell in the task
+        self.states = TaskStates(robots, settle_s)
 
     def set_model(self, model) -> None:
         """Swap in a retrained model (same feature set); the next hop uses it."""
@@ -136,7 +154,7 @@ class Scorer:
         windows = fresh
         psi = hop_features(windows, self.names)  # (R, F), as measured
         clipped = np.clip(psi, self.low, self.high)  # what the model sees
-        states = [self._state(w.sysid, t_end) for w in windows]
+        states = [self.states.state(w.sysid, t_end) for w in windows]
         finite = np.isfinite(psi).all(axis=1)
         trust = lower = upper = np.zeros(0)
         drivers: list[str | None] = [None] * len(windows)
@@ -173,16 +191,6 @@ class Scorer:
         for sysid in records:
             self._last_t[sysid] = t_end
         return [records[s] for s in sorted(records)]
-
-    def _state(self, sysid: int, t: float) -> str:
-        """The robot's state at hop t: `flying` only once it has flown the task for `settle_s`
-        (taking off and joining the formation, or rejoining after a hold, is not flying the task yet)."""
-        state = robot_state(self.robots[sysid])
-        if state != "flying":
-            self._task_since.pop(sysid, None)
-            return state
-        since = self._task_since.setdefault(sysid, t)
-        return "flying" if t - since >= self.settle_s else "commanded"
 
     def _predict(self, clipped: np.ndarray, states: list[str]):
         """clipped (N, F) finite rows in the box -> trust, lower, upper (N,) and each row's driver,
