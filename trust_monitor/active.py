@@ -76,6 +76,20 @@ def rank_candidates(model: STLModel, candidates, labelled, n: int, *, strategy: 
     return kept[_greedy_kcenter(points, labelled, n)]
 
 
+def farthest_first(candidates, labelled, n: int, names) -> np.ndarray:
+    """Without a model yet: up to ``n`` candidate rows, each the farthest (in box units) from the
+    labelled rows and the rows picked before it, best first: (min(n, C),) indices.
+
+    The maximum-difference half of the pool score, for a cold start. candidates (C, F) and labelled
+    (N, F, may be empty) are ψ rows in the order of ``names``."""
+    candidates = np.asarray(candidates, dtype=float)
+    labelled = np.asarray(labelled, dtype=float).reshape(-1, len(names))
+    n = min(int(n), len(candidates))
+    if n <= 0:
+        return np.zeros(0, dtype=int)
+    return _greedy_kcenter(to_box_unit(candidates, names), to_box_unit(labelled, names), n)
+
+
 def propose_queries(model: STLModel, existing_psi, low, high, n: int, seed: int = 0, *,
                     strategy: str = DEFAULT_STRATEGY, pool: int = 4096, **options) -> np.ndarray:
     """Synthesise ``n`` query ψ rows inside the box [low, high] (each (F,)): (n, F).

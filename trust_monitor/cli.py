@@ -17,6 +17,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("bridge.commands.inspect", "summarise an MCAP or tlog file per robot"),
     "export-tlog": ("bridge.commands.export_tlog", "write an MCAP recording's raw frames as a .tlog"),
     "recover": ("bridge.commands.recover", "rebuild a cut-short MCAP file from its complete chunks"),
+    "rate": ("trust_monitor.commands.rate", "rate recorded flights' windows offline (answers go to the feedback store)"),
+    "train": ("trust_monitor.commands.train", "train a trust model from feedback stores, with a held-out report"),
     "bench": ("trust_monitor.bench.cli", "reproduce the paper's experiments with simulated operators"),
 }
 

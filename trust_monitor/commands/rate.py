@@ -1,0 +1,209 @@
+"""`trust-monitor rate LOG... [--feedback FILE] [--unit robot|team] [--model M] [--max N] [--who NAME]`:
+rate recorded flights offline, so that `train` can make your own trust model.
+
+Replays each log (an MCAP recording from `record` or `live`, or a .tlog) through the bridge,
+collects the windows of the robots flying the task (every 5th hop: neighbouring windows overlap by
+90 %), or team ψ over them with `--unit team`, and asks about the ones the active-learning pool
+score finds most worth it. Each question shows the robot, the window's times (from the log's start
+and as team time), its three features, the current model's trust and uncertainty band, and the time
+range to look at in Rerun (the `time` timeline, UTC). Every third question is a pair of windows
+whose predicted trust is close: which one do you trust more?
+
+Answers (typed, or scripted one a line on stdin):
+  1..5   rate the window: 1 = no trust, 2 = low, 3 = neutral, 4 = high, 5 = full trust
+  1, 2   for a pair: the window you trust more, the first or the second shown
+  s      skip this question (asked again in a later session, not in this one)
+  u      undo this session's last answer (withdrawn from the store) and ask it again
+  q      quit (so does the end of the input, and Ctrl-C)
+
+Each answer is on disk in the feedback store (default logs/feedback.sqlite) before the next question,
+with its provenance: the log's path, robot (0 = the team), window start and end, the features shown,
+who answered, and the version of the model that asked. A window already answered (same log, robot
+and window start, in a rating or a pair) is never asked again, so running the same command again
+resumes where you stopped.
+
+The model that ranks the questions is `--model M` if given; else the bundled model (none for team
+ψ) until the store holds 8 ratings of the unit, then one trained on them, retrained after every 5
+new ratings.
+"""
+from __future__ import annotations
+
+import argparse
+import getpass
+import sys
+import time
+from pathlib import Path
+
+from bridge.commands import UsageError, command
+from bridge.replay import open_log
+from trust_monitor.default_model import load_model
+from trust_monitor.features import REGISTRY
+from trust_monitor.feedback import FeedbackStore, Preference
+from trust_monitor.levels import level_index, nearest_level
+from trust_monitor.pool import UNITS, Candidate, collect
+from trust_monitor.rating import NO_MODEL, Question, RatingSession
+
+DEFAULT_STORE = Path("logs") / "feedback.sqlite"
+HINTS = {"rate": "1..5 (1 = no trust, 5 = full trust)", "prefer": "1 or 2 (the window you trust more)"}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("logs", type=Path, nargs="+", metavar="LOG", help="MCAP recordings or .tlog files")
+    parser.add_argument("--feedback", type=Path, default=DEFAULT_STORE, metavar="FILE",
+                        help="the feedback store to write (default: %(default)s)")
+    parser.add_argument("--unit", choices=tuple(UNITS), default="robot",
+                        help="rate per-robot windows (default) or team ψ (the paper's unit)")
+    parser.add_argument("--model", type=Path, metavar="M",
+                        help="the model that picks the questions (default: see above)")
+    parser.add_argument("--max", type=int, metavar="N", help="stop after N answers (default: no limit)")
+    parser.add_argument("--who", metavar="NAME", help="who answers, stored with each answer (default: your login)")
+
+
+def _who() -> str:
+    try:
+        return getpass.getuser()
+    except (OSError, KeyError):
+        return "operator"
+
+
+def _clock(t: float, date: bool = False) -> str:
+    """Team time (unix s) as Rerun shows a timestamp: UTC, to a tenth of a second."""
+    text = time.strftime("%Y-%m-%d %H:%M:%S" if date else "%H:%M:%S", time.gmtime(t))
+    return f"{text}.{int(t * 10) % 10}"
+
+
+def _features(c: Candidate) -> str:
+    parts = []
+    for name, value in c.ref.features.items():
+        unit = REGISTRY[name].unit
+        parts.append(f"{name} {value:.3f}" if unit == "1" else f"{name} {value:.2f} {unit}")
+    return ", ".join(parts)
+
+
+def _window_lines(c: Candidate, band, model_note: str, model: str) -> list[str]:
+    r = c.ref
+    who = "the team" if r.robot == 0 else f"uav{r.robot}"
+    lines = [f"{who} in {Path(r.source).name}: {r.t_start - c.log_start:.1f}-{r.t_end - c.log_start:.1f} s "
+             f"into the log (team time {r.t_start:.3f}-{r.t_end:.3f})",
+             f"  {_features(c)}"]
+    if band is None:
+        lines.append("  model: none yet (trained once 8 ratings are in)")
+    else:
+        trust, lower, upper = band
+        level = float(nearest_level(trust))
+        lines.append(f"  model {model} ({model_note}): trust {trust:+.2f}, band [{lower:+.2f}, {upper:+.2f}], "
+                     f"level {level:g} = key {int(level_index([level])[0]) + 1}")
+    lines.append(f"  in Rerun: time {_clock(r.t_start, date=True)}-{_clock(r.t_end)} UTC"
+                 + ("" if r.robot == 0 else f", /trust/uav{r.robot}"))
+    return lines
+
+
+def show(q: Question, note: str) -> None:
+    bands = q.bands or (None,) * len(q.windows)
+    if q.kind == "rate":
+        first, *rest = _window_lines(q.windows[0], bands[0], note, q.model)
+        lines = [f"[{q.number}] rate {first}", *rest]
+    else:
+        lines = [f"[{q.number}] which do you trust more?"]
+        for i, (c, band) in enumerate(zip(q.windows, bands), 1):
+            first, *rest = _window_lines(c, band, note, q.model)
+            lines += [f"  {i}: {first}"] + [f"    {x}" for x in rest]
+    print("\n".join(lines), flush=True)
+
+
+def _read(prompt: str, echo: bool) -> str | None:
+    """One answer line; None at the end of the input."""
+    try:
+        text = input(prompt)
+    except EOFError:
+        print(flush=True)
+        return None
+    if echo:  # scripted: the transcript shows the answer after its prompt
+        print(text, flush=True)
+    return text
+
+
+def ask(session: RatingSession, max_answers: int | None, echo: bool) -> None:
+    """Question, answer, repeat: until every window is answered, --max answers, q or the end of input."""
+    while max_answers is None or len(session.done) < max_answers:
+        q = session.next_question()
+        if q is None:
+            print("every window of these logs is answered or skipped", flush=True)
+            return
+        show(q, session.model_note)
+        while True:
+            text = _read(f"{HINTS[q.kind]}, s skip, u undo, q quit> ", echo)
+            answer = None if text is None else text.strip().lower()
+            if answer in (None, "q"):
+                return
+            if answer == "s":
+                session.skip(q)
+                break
+            if answer == "u":
+                back = session.undo()
+                if back is not None:
+                    print(f"undone: question {back.number}, asked again", flush=True)
+                    break
+                print("nothing to undo in this session", flush=True)
+                continue
+            try:
+                if q.kind == "rate":
+                    session.rate(q, answer)
+                elif answer in ("1", "2"):
+                    session.prefer(q, int(answer))
+                else:
+                    raise ValueError(answer)
+                break
+            except ValueError:
+                print(f"answer {HINTS[q.kind]}, s to skip, u to undo the last answer, q to quit", flush=True)
+
+
+def _summary(session: RatingSession, store: Path) -> str:
+    prefs = sum(isinstance(a.record, Preference) for a in session.done)
+    return (f"{len(session.done)} answers this session in {store} ({len(session.done) - prefs} ratings, "
+            f"{prefs} preferences; {session.undone} undone, {len(session.skipped)} windows skipped); "
+            f"{len(session.pending())} windows not asked yet")
+
+
+@command
+def run(args: argparse.Namespace) -> int:
+    if args.max is not None and args.max < 1:
+        raise UsageError(f"--max must be at least 1, got {args.max}")
+    logs = list(dict.fromkeys(p.resolve() for p in args.logs))
+    for log in logs:
+        open_log(log)  # a missing file, or one that is no log, is the first thing to say
+    feature_set = UNITS[args.unit]
+    try:
+        model = load_model(args.model) if args.model or args.unit == "robot" else None
+        if model is not None:
+            model.check_feature_set(feature_set)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    candidates: list[Candidate] = []
+    for log in logs:
+        found = collect(log, args.unit)
+        print(f"{log.name}: {len(found)} {'team windows' if args.unit == 'team' else 'robot windows'} "
+              f"of flying robots", file=sys.stderr)
+        candidates += found
+    args.feedback.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        store = FeedbackStore(args.feedback)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    with store:
+        session = RatingSession(candidates, store, feature_set, args.who or _who(), model,
+                                fixed=args.model is not None)
+        print(f"{len(session.pending())} of {len(candidates)} windows not answered yet in {args.feedback}; "
+              f"model: {model.version if model is not None else NO_MODEL} ({session.model_note})", flush=True)
+        try:
+            ask(session, args.max, echo=not sys.stdin.isatty())
+        except KeyboardInterrupt:
+            print(flush=True)  # end the prompt's line
+            print(f"interrupted: {_summary(session, args.feedback)}", file=sys.stderr)
+            return 130
+        print(_summary(session, args.feedback), flush=True)
+    return 0

@@ -1,0 +1,116 @@
+"""`trust-monitor train STORE... [--out MODEL] [--method improved|paper] [--holdout 0.2] [--seed S]
+[--unit robot|team] [--force]`: an operator's answers -> a trust model file.
+
+Reads the ratings and preferences of one or more feedback stores (from `rate`, `live`, `study`; an
+answer withdrawn with undo is left out), holds out a seeded share of each kind, trains the two-step
+model on the rest (task a on the ratings; task b on the preferences, skipped with a note if there are
+none) and prints a report: how many labels of each kind were used and held out, the held-out level
+accuracy and preference accuracy (beside the bundled model's on the same answers, for the robot
+unit), how often a held-out rated level lies inside the model's uncertainty band and how wide the
+band is, and the model's id. The model saved is the one measured (trained without the held-out
+answers); `--holdout 0` trains on everything and measures nothing.
+
+`--unit robot` (default) trains on per-robot windows (feature set robot-relative/1), `--unit team`
+on team ψ (team/1); records of the other unit are left out and counted. A store whose windows carry
+features of another set, too few ratings, or a missing store end with one line (exit 1). The file
+loads in `live` and `replay` with `--model` (a team model only where team ψ is scored).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bridge.commands import UsageError, command
+from trust_monitor.default_model import load_model
+from trust_monitor.model import DEFAULT_METHOD, PRESETS
+from trust_monitor.pool import UNITS
+from trust_monitor.training import (MIN_TRAIN_RATINGS, Evaluation, LabelError, evaluate, fit, needed_ratings,
+                                    read_labels, split)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("stores", type=Path, nargs="+", metavar="STORE", help="feedback stores (.sqlite)")
+    parser.add_argument("--out", type=Path, metavar="MODEL", help="model file (default: logs/model-<UTC time>.pt)")
+    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--method", choices=sorted(PRESETS), default=DEFAULT_METHOD,
+                        help="improved (default) or the paper's exact formulation")
+    parser.add_argument("--holdout", type=float, default=0.2, metavar="SHARE",
+                        help="share of each kind of answer held out to measure the model (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the split and the training (default 0)")
+    parser.add_argument("--unit", choices=tuple(UNITS), default="robot",
+                        help="per-robot windows (default) or team ψ (the paper's unit)")
+
+
+def _pct(x: float | None, n: int) -> str:
+    return "-" if x is None else f"{100 * x:.1f} % ({round(x * n)} of {n})"
+
+
+def _report_lines(ev: Evaluation, base: Evaluation | None) -> list[str]:
+    lines = []
+    vs = (lambda x, n: f"   bundled model: {_pct(x, n)}") if base is not None else (lambda x, n: "")
+    if ev.ratings:
+        lines += [f"held-out level accuracy       {_pct(ev.level_accuracy, ev.ratings)}"
+                  f"{vs(base and base.level_accuracy, ev.ratings)}",
+                  f"band on held-out ratings      {100 * ev.band_coverage:.1f} % of the rated levels inside, "
+                  f"mean width {ev.band_width:.2f}"]
+    else:
+        lines.append("held-out ratings: none")
+    if ev.preferences:
+        lines.append(f"held-out preference accuracy  {_pct(ev.preference_accuracy, ev.preferences)}"
+                     f"{vs(base and base.preference_accuracy, ev.preferences)}")
+    else:
+        lines.append("held-out preferences: none")
+    return lines
+
+
+@command
+def run(args: argparse.Namespace) -> int:
+    if not 0 <= args.holdout < 1:
+        raise UsageError(f"--holdout must be in [0, 1), got {args.holdout:g}")
+    out = args.out or Path("logs") / time.strftime("model-%Y%m%dT%H%M%SZ.pt", time.gmtime())
+    if out.exists() and not args.force:
+        raise UsageError(f"{out} exists; use --force to overwrite it, or choose another --out")
+    feature_set = UNITS[args.unit]
+    try:
+        labels = read_labels(args.stores, feature_set)
+    except LabelError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    n = len(labels.ratings)
+    need = needed_ratings(args.holdout)
+    if n < need:
+        other = f" ({labels.other_unit} answers about the other unit are left out)" if labels.other_unit else ""
+        print(f"error: too few ratings of {feature_set.id}: {n} in the stores{other}; need at least {need} "
+              f"({MIN_TRAIN_RATINGS} to train on, {100 * args.holdout:g} % held out)", file=sys.stderr)
+        return 1
+    rng = np.random.default_rng(args.seed)
+    r_train, r_held = split(n, args.holdout, rng)
+    p_train, p_held = split(len(labels.preferences), args.holdout, rng)
+    pick = lambda items, idx: [items[i] for i in idx]  # noqa: E731
+    train_r, held_r = pick(labels.ratings, r_train), pick(labels.ratings, r_held)
+    train_p, held_p = pick(labels.preferences, p_train), pick(labels.preferences, p_held)
+
+    model = fit(train_r, train_p, feature_set, args.method, args.seed)
+    ev = evaluate(model, held_r, held_p)
+    base = evaluate(load_model(), held_r, held_p) if args.unit == "robot" and (held_r or held_p) else None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+
+    print(f"{'':14}{'ratings':>8}{'preferences':>13}")
+    print(f"{'trained on':14}{len(train_r):>8}{len(train_p):>13}")
+    print(f"{'held out':14}{len(held_r):>8}{len(held_p):>13}")
+    if labels.other_unit:
+        other = "team ψ" if args.unit == "robot" else "per-robot windows"
+        print(f"left out: {labels.other_unit} answers about {other} (--unit {'team' if args.unit == 'robot' else 'robot'})")
+    if not train_p:
+        print("task b skipped: no preferences to train on")
+    for line in _report_lines(ev, base):
+        print(line)
+    print(f"model {model.version} ({args.method}, {feature_set.id}, seed {args.seed}) -> {out}")
+    return 0
