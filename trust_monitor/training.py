@@ -72,11 +72,11 @@ def needed_ratings(holdout: float) -> int:
 
 
 def _held_count(n: int, holdout: float) -> int:
-    return int(round(holdout * n))
+    return int(holdout * n + 0.5)  # half up, not to even: 25 % of 10 is 3
 
 
 def split(n: int, holdout: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (train, held out) of n items; round(holdout · n) held out, drawn from rng."""
+    """Indices (train, held out) of n items; holdout · n (rounded half up) held out, drawn from rng."""
     order = rng.permutation(n)
     held = _held_count(n, holdout)
     return np.sort(order[held:]), np.sort(order[:held])

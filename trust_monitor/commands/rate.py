@@ -162,8 +162,8 @@ def ask(session: RatingSession, max_answers: int | None, echo: bool) -> None:
 
 def _summary(session: RatingSession, store: Path) -> str:
     prefs = sum(isinstance(a.record, Preference) for a in session.done)
-    return (f"{len(session.done)} answers this session in {store} ({len(session.done) - prefs} ratings, "
-            f"{prefs} preferences; {session.undone} undone, {len(session.skipped)} windows skipped); "
+    return (f"{len(session.done)} answers this session in {store} (ratings {len(session.done) - prefs}, "
+            f"preferences {prefs}, undone {session.undone}, windows skipped {len(session.skipped)}); "
             f"{len(session.pending())} windows not asked yet")
 
 
@@ -182,12 +182,6 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    candidates: list[Candidate] = []
-    for log in logs:
-        found = collect(log, args.unit)
-        print(f"{log.name}: {len(found)} {'team windows' if args.unit == 'team' else 'robot windows'} "
-              f"of flying robots", file=sys.stderr)
-        candidates += found
     args.feedback.parent.mkdir(parents=True, exist_ok=True)
     try:
         store = FeedbackStore(args.feedback)
@@ -195,6 +189,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     with store:
+        candidates: list[Candidate] = []
+        for log in logs:
+            found = collect(log, args.unit)
+            print(f"{log.name}: {len(found)} {'team windows' if args.unit == 'team' else 'robot windows'} "
+                  f"of flying robots", file=sys.stderr)
+            candidates += found
         session = RatingSession(candidates, store, feature_set, args.who or _who(), model,
                                 fixed=args.model is not None)
         print(f"{len(session.pending())} of {len(candidates)} windows not answered yet in {args.feedback}; "
