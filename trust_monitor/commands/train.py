@@ -47,26 +47,41 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="per-robot windows (default) or team ψ (the paper's unit)")
 
 
-def _pct(x: float | None, n: int) -> str:
-    return "-" if x is None else f"{100 * x:.1f} % ({round(x * n)} of {n})"
+def _pct(x: float, n: int) -> str:
+    return f"{100 * x:.1f} % ({round(x * n)} of {n})"
 
 
 def _report_lines(ev: Evaluation, base: Evaluation | None) -> list[str]:
-    lines = []
-    vs = (lambda x, n: f"   bundled model: {_pct(x, n)}") if base is not None else (lambda x, n: "")
+    """The held-out figures; `base` (the bundled model on the same answers) beside them if given."""
+    def beside(x: float | None, n: int) -> str:
+        return "" if base is None else f"   bundled model: {_pct(x, n)}"
+
     if ev.ratings:
-        lines += [f"held-out level accuracy       {_pct(ev.level_accuracy, ev.ratings)}"
-                  f"{vs(base and base.level_accuracy, ev.ratings)}",
-                  f"band on held-out ratings      {100 * ev.band_coverage:.1f} % of the rated levels inside, "
-                  f"mean width {ev.band_width:.2f}"]
+        lines = [f"held-out level accuracy       {_pct(ev.level_accuracy, ev.ratings)}"
+                 f"{beside(base and base.level_accuracy, ev.ratings)}",
+                 f"band on held-out ratings      {100 * ev.band_coverage:.1f} % of the rated levels inside, "
+                 f"mean width {ev.band_width:.2f}"]
     else:
-        lines.append("held-out ratings: none")
+        lines = ["held-out ratings: none"]
     if ev.preferences:
         lines.append(f"held-out preference accuracy  {_pct(ev.preference_accuracy, ev.preferences)}"
-                     f"{vs(base and base.preference_accuracy, ev.preferences)}")
+                     f"{beside(base and base.preference_accuracy, ev.preferences)}")
     else:
         lines.append("held-out preferences: none")
     return lines
+
+
+def _split(items: list, holdout: float, rng: np.random.Generator) -> tuple[list, list]:
+    train_idx, held_idx = split(len(items), holdout, rng)
+    return [items[i] for i in train_idx], [items[i] for i in held_idx]
+
+
+def _bundled(ratings: list, preferences: list) -> Evaluation | None:
+    """The bundled model on the same held-out answers (None if it is not there)."""
+    try:
+        return evaluate(load_model(), ratings, preferences)
+    except ValueError:
+        return None
 
 
 @command
@@ -90,15 +105,12 @@ def run(args: argparse.Namespace) -> int:
               f"({MIN_TRAIN_RATINGS} to train on, {100 * args.holdout:g} % held out)", file=sys.stderr)
         return 1
     rng = np.random.default_rng(args.seed)
-    r_train, r_held = split(n, args.holdout, rng)
-    p_train, p_held = split(len(labels.preferences), args.holdout, rng)
-    pick = lambda items, idx: [items[i] for i in idx]  # noqa: E731
-    train_r, held_r = pick(labels.ratings, r_train), pick(labels.ratings, r_held)
-    train_p, held_p = pick(labels.preferences, p_train), pick(labels.preferences, p_held)
+    train_r, held_r = _split(labels.ratings, args.holdout, rng)
+    train_p, held_p = _split(labels.preferences, args.holdout, rng)
 
     model = fit(train_r, train_p, feature_set, args.method, args.seed)
     ev = evaluate(model, held_r, held_p)
-    base = evaluate(load_model(), held_r, held_p) if args.unit == "robot" and (held_r or held_p) else None
+    base = _bundled(held_r, held_p) if args.unit == "robot" and (held_r or held_p) else None
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
 
@@ -106,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'trained on':14}{len(train_r):>8}{len(train_p):>13}")
     print(f"{'held out':14}{len(held_r):>8}{len(held_p):>13}")
     if labels.other_unit:
-        other = "team ψ" if args.unit == "robot" else "per-robot windows"
-        print(f"left out: {labels.other_unit} answers about {other} (--unit {'team' if args.unit == 'robot' else 'robot'})")
+        other, flag = ("team ψ", "team") if args.unit == "robot" else ("per-robot windows", "robot")
+        print(f"left out: {labels.other_unit} answers about {other} (train them with --unit {flag})")
     if not train_p:
         print("task b skipped: no preferences to train on")
     for line in _report_lines(ev, base):
