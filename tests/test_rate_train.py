@@ -171,6 +171,8 @@ def test_max_stops_after_n_answers_and_the_model_is_retrained_on_the_answers(mon
     assert {r.model_version for r in got[:11]} == {bundled}
     assert got[11].model_version != bundled and "trained on the 8 ratings so far" in out.split("[12]")[1]
     assert len(ratings) == 8
+    # the bundled model's confidence is not this operator's: its questions spread to the stalled uav2 too
+    assert any(r.window.robot == 2 and r.window.features["formation_error"] > 5 for r in ratings[:6])
 
 
 def test_an_interrupted_session_resumes_without_asking_again(monkeypatch, capsys, tmp_path, flight_log):

@@ -12,7 +12,9 @@ The current model is the one given (``fixed=True``: `rate --model`), else the st
 bundled model for robot windows, none for team ψ) until the store holds ``MIN_TRAIN_RATINGS`` ratings
 of the feature set, then one trained on them (every answer in the store, not only this session's),
 retrained after every ``retrain_every`` new ratings. With no model at all the pick is the
-window farthest from everything rated (:func:`trust_monitor.active.farthest_first`).
+window farthest from everything rated (:func:`trust_monitor.active.farthest_first`). While the
+model is the starting one, its confidence is another operator's: the pool score then chooses among
+all windows (``keep=1``), not only the most uncertain quarter, so the first answers spread.
 
 An answer is appended to the store (durable when the call returns) with its provenance: the
 windows' refs, who answered and the version of the model that asked. Undo withdraws this session's
@@ -32,6 +34,7 @@ from trust_monitor.pool import Candidate, model_psi, window_key
 from trust_monitor.training import MIN_TRAIN_RATINGS, fit
 
 NO_MODEL = "none"
+KEEP = 0.25  # rank_candidates' default: k-center among the most uncertain quarter
 
 
 @dataclass(frozen=True)
@@ -99,7 +102,10 @@ class RatingSession:
             order = farthest_first(psi, labelled, 2, self.names)
             first, trust = int(order[0]), None
         else:
-            first = int(rank_candidates(self.model, psi, labelled, 1)[0])
+            # the starting model's confidence is another operator's: choose among all windows, not
+            # only its most uncertain quarter, so the first answers spread over what the logs hold
+            keep = 1.0 if self.model_note == "starting" else KEEP
+            first = int(rank_candidates(self.model, psi, labelled, 1, keep=keep)[0])
             trust = self.model.predict(psi)
         self._asked += 1
         picks = [first]

@@ -24,7 +24,9 @@ resumes where you stopped.
 
 The model that ranks the questions is `--model M` if given; else the bundled model (none for team
 ψ) until the store holds 8 ratings of the unit, then one trained on them, retrained after every 5
-new ratings.
+new ratings. While it is the bundled one, whose confidence is another operator's, the questions
+spread over all the windows (healthy and faulty alike) rather than only where it is unsure. If the
+log has a Rerun recording beside it (`live` saves LOG.rrd), the time range names it.
 """
 from __future__ import annotations
 
@@ -95,8 +97,9 @@ def _window_lines(c: Candidate, band, model_note: str, model: str) -> list[str]:
         level = float(nearest_level(trust))
         lines.append(f"  model {model} ({model_note}): trust {trust:+.2f}, band [{lower:+.2f}, {upper:+.2f}], "
                      f"level {level:g} = key {int(level_index([level])[0]) + 1}")
-    lines.append(f"  in Rerun: time {_clock(r.t_start, date=True)}-{_clock(r.t_end)} UTC"
-                 + ("" if r.robot == 0 else f", /trust/uav{r.robot}"))
+    rrd = Path(r.source).with_suffix(".rrd")  # `live` saves its view beside its recording
+    lines.append(f"  in Rerun{f' ({rrd.name})' if rrd.is_file() else ''}: time {_clock(r.t_start, date=True)}-"
+                 f"{_clock(r.t_end)} UTC" + ("" if r.robot == 0 else f", /trust/uav{r.robot}"))
     return lines
 
 
