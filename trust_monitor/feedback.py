@@ -26,6 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
+from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET, TEAM_SET
 from trust_monitor.levels import level_index
 
 _SCHEMA = """
@@ -68,14 +69,29 @@ class WindowRef:
     t_start: float  # s, team time
     t_end: float
     features: dict[str, float]  # name -> value, as shown to the operator
+    # FeatureSet.id the features were computed with; None (older records): see feature_set_id
+    feature_set: str | None = None
 
     def __post_init__(self) -> None:
         bad = [k for k, v in self.features.items() if not math.isfinite(v)]
         if not self.features or bad:
             raise ValueError(f"a feedback window needs finite features, got {self.features}")
 
+    @property
+    def feature_set_id(self) -> str:
+        """The feature set of this window: as recorded, else inferred from the default feature names
+        (robot 0: the team set, else the robot set), else ``custom:<names>``."""
+        if self.feature_set is not None:
+            return self.feature_set
+        if sorted(self.features) == sorted(DEFAULT_FEATURES):
+            return (TEAM_SET if self.robot == 0 else ROBOT_SET).id
+        return "custom:" + ",".join(sorted(self.features))
+
     def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        doc = asdict(self)
+        if self.feature_set is None:  # records that do not say stay as they were written before
+            del doc["feature_set"]
+        return json.dumps(doc, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "WindowRef":
