@@ -37,7 +37,7 @@ def test_the_scripted_session_shows_both_escalations_and_the_answers(session):
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     assert "ESCALATION uav2 low_trust" in text and "ESCALATION uav5 low_trust" in text
-    assert "uav3 hold: accepted" in text  # the vehicle's answer and its new mode
+    assert "uav3 hold: accepted, mode Hold" in text  # the vehicle's answer, its new mode as QGC names it
     assert "? unknown command 'bogus'" in text  # a bad line gets one line, the session goes on
     assert "stored:" in text and "input ended; monitoring goes on" in text
 

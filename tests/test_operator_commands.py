@@ -66,3 +66,11 @@ def test_bad_input_is_one_line(line, message):
         parse(line)
     text = str(err.value)
     assert message in text and "\n" not in text
+
+
+def test_px4_modes_are_shown_with_qgroundcontrols_names():
+    from trust_monitor.operator.commands import qgc_mode
+
+    assert [qgc_mode(m) for m in ("MISSION", "LOITER", "RTL", "LAND", "TAKEOFF")] == \
+        ["Mission", "Hold", "Return", "Land", "Takeoff"]
+    assert qgc_mode("GUIDED") == "GUIDED" and qgc_mode(None) is None  # ArduPilot's as they are

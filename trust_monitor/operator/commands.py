@@ -112,3 +112,14 @@ def parse(line: str) -> Command | None:
     if not 0 <= seconds <= 3600:
         raise CommandError(f"sleep takes 0..3600 seconds, not '{args[0]}'")
     return Command("sleep", seconds=seconds)
+
+
+# PX4 flight modes as pymavlink names them -> as QGroundControl shows them (the names operators know)
+QGC_MODES = {"MISSION": "Mission", "LOITER": "Hold", "RTL": "Return", "LAND": "Land", "TAKEOFF": "Takeoff",
+             "OFFBOARD": "Offboard", "POSCTL": "Position", "ALTCTL": "Altitude", "MANUAL": "Manual",
+             "STABILIZED": "Stabilized", "ACRO": "Acro", "RTGS": "Return to GCS", "FOLLOWME": "Follow Me"}
+
+
+def qgc_mode(mode: str | None) -> str | None:
+    """A mode name as QGroundControl shows it for PX4 (others, e.g. ArduPilot's, as they are)."""
+    return None if mode is None else QGC_MODES.get(mode, mode)

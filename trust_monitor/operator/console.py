@@ -30,7 +30,7 @@ from prompt_toolkit.patch_stdout import patch_stdout
 from trust_monitor.feedback import FeedbackStore, Preference, Rating, WindowRef
 from trust_monitor.levels import key_to_level
 from trust_monitor.operator import commands as cmds
-from trust_monitor.operator.commands import Command, CommandError
+from trust_monitor.operator.commands import Command, CommandError, qgc_mode
 from trust_monitor.operator.monitor import Monitor, Snapshot
 
 FEEDBACK_TOPIC = "/operator/feedback"
@@ -91,7 +91,7 @@ def robot_line(r) -> str:
     link = "LOST" if r.link_stale else "ok"
     bat = "" if r.battery is None else f"  bat {100 * r.battery:.0f}%"
     state = rec.get("state", "?") if rec else "no_data"
-    return f"uav{r.sysid:<3d} {_trust_text(rec):>12}  {state:<9} {r.mode or '?':<10} link {link} {r.loss_pct:.1f}%{bat}"
+    return f"uav{r.sysid:<3d} {_trust_text(rec):>12}  {state:<9} {qgc_mode(r.mode) or '?':<10} link {link} {r.loss_pct:.1f}%{bat}"
 
 
 def escalation_line(e: dict, now: float | None) -> str:
@@ -257,7 +257,7 @@ class Console:
     def _guidance(self, c: Command, source: str) -> list[str]:
         self._event(f"operator: {c.name} uav{c.sysid}", "info")
         out = self.monitor.guide(c.sysid, c.name)
-        mode = f", mode {out.mode}" if out.mode else ""
+        mode = f", mode {qgc_mode(out.mode)}" if out.mode else ""
         why = f" ({out.result})" if out.result and out.outcome != "accepted" else ""
         text = f"uav{c.sysid} {c.name}: {out.outcome.replace('_', ' ')}{why}{mode}"
         self._command_record(c, source, out.outcome, result=out.result, mode=out.mode)
