@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("bridge.commands.inspect", "summarise an MCAP or tlog file per robot"),
     "export-tlog": ("bridge.commands.export_tlog", "write an MCAP recording's raw frames as a .tlog"),
     "recover": ("bridge.commands.recover", "rebuild a cut-short MCAP file from its complete chunks"),
+    "study": ("trust_monitor.commands.study", "teach the monitor an operator's trust: fly, ask, train, propose, fly again"),
     "bench": ("trust_monitor.bench.cli", "reproduce the paper's experiments with simulated operators"),
 }
 

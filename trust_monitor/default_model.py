@@ -48,17 +48,18 @@ def random_flight(seed: int, seconds: float, speedup: float) -> Flight:
     """A flight with random behaviour: one team speed, per-vehicle formation looseness and heading
     sway (mostly tidy, some loose), and 0-2 faults of the kinds trust should catch."""
     rng = np.random.default_rng(seed)
-    vehicle_params = {}
-    for sysid in range(1, 7):
-        loose = rng.random() < 0.35
-        vehicle_params[sysid] = {
-            "TM_FORM_ERR": float(rng.uniform(0, 15) if loose else rng.uniform(0, 1.5)),
-            "TM_HDG_JIT": float(rng.uniform(0, 0.9) if rng.random() < 0.35 else rng.uniform(0, 0.05)),
-        }
+    vehicle_params = {sysid: random_behaviour(rng) for sysid in range(1, 7)}
     faults = tuple(f"{int(rng.integers(1, 7))}:{rng.choice(TRUST_FAULTS)}@{rng.uniform(40, seconds - 40):.0f}"
                    for _ in range(int(rng.integers(0, 3))))
     return Flight(seed=seed, seconds=seconds, speedup=speedup, faults=faults,
                   team_params={"TM_CRUISE_SPD": float(rng.uniform(2, 11))}, vehicle_params=vehicle_params)
+
+
+def random_behaviour(rng: np.random.Generator) -> dict[str, float]:
+    """One vehicle's random formation looseness and heading sway: mostly tidy, about a third loose."""
+    loose = rng.random() < 0.35
+    return {"TM_FORM_ERR": float(rng.uniform(0, 15) if loose else rng.uniform(0, 1.5)),
+            "TM_HDG_JIT": float(rng.uniform(0, 0.9) if rng.random() < 0.35 else rng.uniform(0, 0.05))}
 
 
 class _Collect:

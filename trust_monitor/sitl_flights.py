@@ -2,7 +2,9 @@
 
 The product's real path, run for data: the simulator sends every vehicle's API stream to one UDP
 port; a bridge Ingest reads it, and `Guidance` asks each new robot for its formation slot over
-MAVLink exactly as `live` does. Used by the bundled model's training script and the escalation
+MAVLink exactly as `live` does. Behaviour parameters in `Flight.param_set` are set at run time over
+MAVLink (PARAM_SET through the bridge's Sender, each confirmed by its PARAM_VALUE echo), as a ground
+station would; those in `team_params` / `vehicle_params` are in the scenario. Used by the bundled model's training script and the escalation
 benchmark, and by tests; the ground truth (fault onsets, commands) comes from the simulator's truth
 file.
 """
@@ -19,6 +21,7 @@ from bridge.frames import RawChunk
 from bridge.guidance import Guidance, Sender
 from bridge.ingest import Ingest, IngestConfig
 from bridge.links import LinkSet, open_link
+from bridge.param_set import ParamSetter
 from sitl_fake import FakeSitl, SitlConfig
 from sitl_fake.scenario import Scenario
 from sitl_fake.truth import read_truth
@@ -36,6 +39,7 @@ class Flight:
     team_params: dict[str, float] = field(default_factory=dict)
     vehicle_params: dict[int, dict[str, float]] = field(default_factory=dict)
     then: str = "patrol"  # keep flying to new targets for the whole flight
+    param_set: dict[int, dict[str, float]] = field(default_factory=dict)  # sysid -> set over MAVLink
 
     def scenario(self) -> Scenario:
         return Scenario(then=self.then, team_params=dict(self.team_params),
@@ -48,6 +52,8 @@ class FlownRun:
     ingest: Ingest
     truth: list[dict]
     chunks: list[RawChunk] | None  # every chunk received (and sent), if kept
+    params: dict[int, dict[str, float]] = field(default_factory=dict)  # param_set values as echoed
+    params_missing: dict[int, list[str]] = field(default_factory=dict)  # param_set names never echoed
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -57,15 +63,26 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 
 def fly(flight: Flight, listeners: Callable[[Ingest], Sequence] = lambda ingest: (),
-        config: IngestConfig = IngestConfig(), keep_chunks: bool = False) -> FlownRun:
+        config: IngestConfig = IngestConfig(), keep_chunks: bool = False,
+        on_chunk: Callable[[RawChunk], None] | None = None) -> FlownRun:
     """Fly `flight` to its end. `listeners(ingest)` makes the Ingest listeners (added after Guidance;
-    they may keep the Ingest, e.g. for its robots' states). Returns the run."""
+    they may keep the Ingest, e.g. for its robots' states). `on_chunk` gets every chunk received and
+    sent (e.g. `Recorder.write_raw`). Returns the run."""
     port = free_udp_port()
     links = LinkSet([open_link(f"udpin:127.0.0.1:{port}")])
     ingest = Ingest(config)
     chunks: list[RawChunk] | None = [] if keep_chunks else None
-    sender = Sender(links, on_tx=chunks.append if keep_chunks else None)
+    sinks = [f for f in (chunks.append if keep_chunks else None, on_chunk) if f is not None]
+
+    def sink(chunk: RawChunk) -> None:
+        for f in sinks:
+            f(chunk)
+
+    sender = Sender(links, on_tx=sink if sinks else None)
     ingest.listeners.append(Guidance(sender, ingest.robots))
+    setter = ParamSetter(sender, ingest.robots, flight.param_set)
+    if flight.param_set:
+        ingest.listeners.append(setter)
     ingest.listeners += listeners(ingest)
     with tempfile.TemporaryDirectory() as tmp:
         truth_path = Path(tmp) / "truth.jsonl"
@@ -79,12 +96,12 @@ def fly(flight: Flight, listeners: Callable[[Ingest], Sequence] = lambda ingest:
                 batch = links.read(0.1)
                 quiet = 0 if batch else quiet + 1
                 for c in batch:
-                    if chunks is not None:
-                        chunks.append(c)
+                    if sinks:
+                        sink(c)
                     ingest.feed(c)
         ingest.finish()
         truth = read_truth(truth_path)
-    return FlownRun(flight, ingest, truth, chunks)
+    return FlownRun(flight, ingest, truth, chunks, setter.confirmed, setter.pending())
 
 
 def fault_onsets(truth: list[dict]) -> list[dict]:
