@@ -123,3 +123,39 @@ def _greedy_kcenter(points: np.ndarray, labelled: np.ndarray, n: int) -> np.ndar
         gap = np.minimum(gap, np.sqrt(((points - points[picked[-1]]) ** 2).sum(-1)))
         gap[picked] = -np.inf
     return np.array(picked)
+
+
+PAIR_SCORES = ("close", "boundary")
+
+
+def rank_pairs(model: STLModel, candidates, n: int, *, min_gap: float = 0.25, score: str = "boundary",
+               pool: int = 300) -> np.ndarray:
+    """Pick up to ``n`` pairs of candidate rows worth comparing: (n, 2) indices into candidates.
+
+    Pairs of random flights are mostly easy (far apart in trust, already ordered right by a model
+    fitted to the ratings) and add little; the informative ones are those whose order the model is
+    least sure of. ``score="close"`` ranks pairs by |f(a) − f(b)|; ``"boundary"`` (default) adds the
+    distance of their mean trust to the nearest level boundary, so pairs about a boundary, where the
+    level decisions are made, come first. Pairs closer than ``min_gap`` in box units are skipped
+    (nearly the same window twice), and each candidate is used at most once. Only the ``pool`` most
+    uncertain candidates (nearest a boundary) are paired, which bounds the cost at pool²/2 pairs.
+    """
+    if score not in PAIR_SCORES:
+        raise ValueError(f"score must be one of {PAIR_SCORES}, got {score!r}")
+    candidates = np.asarray(candidates, dtype=float)
+    trust = model.predict(candidates)
+    keep = np.argsort(boundary_distance(trust), kind="stable")[:pool]
+    t, z = trust[keep], to_box_unit(candidates[keep], model.features)
+    i, j = np.triu_indices(len(keep), 1)
+    s = np.abs(t[i] - t[j]) + (boundary_distance((t[i] + t[j]) / 2) if score == "boundary" else 0.0)
+    s = np.where(np.linalg.norm(z[i] - z[j], axis=1) >= min_gap, s, np.inf)
+    used: set[int] = set()
+    out: list[tuple[int, int]] = []
+    for k in np.argsort(s, kind="stable"):
+        if len(out) == n or not np.isfinite(s[k]):
+            break
+        a, b = int(i[k]), int(j[k])
+        if a not in used and b not in used:
+            out.append((int(keep[a]), int(keep[b])))
+            used |= {a, b}
+    return np.array(out, dtype=int).reshape(-1, 2)

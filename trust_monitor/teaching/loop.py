@@ -7,13 +7,13 @@
 2. Held-out ratings (a share of the budget) are asked first and never trained on: the accuracy the
    study reports and stops on.
 3. Active rounds: the model (task a on the ratings, task b on the pairs) proposes the next targets
-   (`active.propose_queries`); one flight answers up to one target per vehicle. The vehicles share
-   the team's cruise speed (a vehicle slower than its team falls behind), so a flight's targets share
-   one speed: the first target is proposed over the whole box, the others in a slab of ±SPEED_SLAB
+   (`active.rank_candidates`: least confidence, then k-center) among candidates near the windows
+   flown so far; one flight answers up to one target per vehicle. The vehicles share the team's
+   cruise speed (a vehicle slower than its team falls behind), so a flight's targets share one
+   speed: the first target is chosen among all candidates, the others in a slab of ±SPEED_SLAB
    about its speed. The calibration (refitted from every flight so far) turns each target into
    parameters; the window of that vehicle nearest the target is the question. Pairs are asked in
-   each round between windows whose predicted trust is closest (the model is least sure of their
-   order) and that are not near-duplicates.
+   each round between rated windows whose order the model is least sure of (`active.rank_pairs`).
 4. Stop when the budget is spent (every question counts, skipped and held-out ones included) or when
    the held-out accuracy has not improved for `patience` rounds.
 
@@ -26,15 +26,16 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from trust_monitor.active import propose_queries
+from trust_monitor.active import rank_candidates, rank_pairs
 from trust_monitor.default_model import random_behaviour
-from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET, TEAM_SET, feature_box, to_box_unit
+from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET, TEAM_SET, feature_box
 from trust_monitor.feedback import FeedbackStore, Preference, Rating, WindowRef
 from trust_monitor.model import STLModel
 from trust_monitor.teaching.answerers import Question, Quit, Shown
@@ -42,7 +43,7 @@ from trust_monitor.teaching.calibration import Calibration, nearest_window
 from trust_monitor.teaching.flights import PARAMS, TEAM_PARAM, FlownWindow, fly_study, trajectory
 
 SPEED_SLAB = 0.75  # m/s either side of a flight's first target speed
-PAIR_MIN_GAP = 0.25  # box units: a pair closer than this is nearly one window twice
+CANDIDATES, JITTER = 4096, 0.15  # active targets: flown windows moved by N(0, JITTER) box units
 WINDOWS_PER_ROBOT = 2  # random flights: rated windows per robot and flight (non-overlapping)
 
 
@@ -109,10 +110,14 @@ class StudyResult:
 
 
 class Study:
-    """One study into `out` (see the module docstring). `run()` returns the StudyResult."""
+    """One study into `out` (see the module docstring). `run()` returns the StudyResult.
 
-    def __init__(self, config: StudyConfig, answerer, out: Path, progress: bool = False):
-        self.cfg, self.answerer, self.out = config, answerer, out
+    `evaluate(model) -> dict`, if given, is called after every round; its result is kept in the
+    round's record (the benchmark scores each round's model on its own test sets)."""
+
+    def __init__(self, config: StudyConfig, answerer, out: Path, progress: bool = False,
+                 evaluate: Callable[[STLModel], dict] | None = None):
+        self.cfg, self.answerer, self.out, self.evaluate = config, answerer, out, evaluate
         self.out.mkdir(parents=True, exist_ok=True)
         self.store = FeedbackStore(out / "feedback.sqlite")
         self.asked = Asked()
@@ -190,10 +195,13 @@ class Study:
         self.calibration = Calibration.fit(self.windows)
         return windows
 
-    def _random_params(self) -> dict[int, dict[str, float]]:
-        """The bundled model's random behaviour (mostly tidy vehicles, a loose third), one cruise speed;
-        in the team unit every vehicle alike."""
-        speed = float(self.rng.uniform(1.0, 12.0))
+    def _random_params(self, k: int, of: int) -> dict[int, dict[str, float]]:
+        """The bundled model's random behaviour (mostly tidy vehicles, a loose third) and one cruise
+        speed, stratified: random flight k of `of` draws it from the k-th of `of` equal parts of
+        1..12 m/s, so that even two flights give the calibration speeds far apart. In the team unit
+        every vehicle alike."""
+        part = (12.0 - 1.0) / of
+        speed = float(1.0 + part * (k % of + self.rng.random()))
         same = random_behaviour(self.rng)
         return {s: {TEAM_PARAM: speed, **(same if self.cfg.unit == "team" else random_behaviour(self.rng))}
                 for s in range(1, self.cfg.vehicles + 1)}
@@ -201,8 +209,13 @@ class Study:
     def _random_windows(self, n: int) -> list[FlownWindow]:
         """n rated-to-be windows (or trajectories) from random flights, in random order."""
         picked: list[FlownWindow] = []
+        per_flight = 1 if self.cfg.unit == "team" else self.cfg.vehicles * WINDOWS_PER_ROBOT
+        flights = math.ceil(n / per_flight)
+        strata = self.rng.permutation(flights)
+        k = 0
         while len(picked) < n:
-            windows = self._fly(self._random_params())
+            windows = self._fly(self._random_params(int(strata[k % flights]), flights))
+            k += 1
             if self.cfg.unit == "team":
                 picked.append(trajectory(windows))
                 continue
@@ -244,17 +257,23 @@ class Study:
             self.asked.ratings.append((w, self._rate(w, "train", target=t)))
 
     def _targets(self, n: int) -> np.ndarray:
-        """(n, F) targets for one flight: the first over the whole box, the rest at its speed."""
+        """(n, F) targets for one flight: the first among all candidates, the rest at its speed.
+
+        The candidates (`CANDIDATES` of them) are the windows flown so far, each moved by Gaussian
+        noise of `JITTER` box units: the feasible set Ψ is where flights have been and near it. Over
+        the whole box (a Sobol sample), most queries went to corners that no flight produces and that
+        a sensitive operator rates all alike; near flown data the mapping also lands closer."""
         low, high = feature_box(DEFAULT_FEATURES)
         labelled = self._training_arrays()[0]
-        seed = self.cfg.seed * 1000 + self.flights
-        first = propose_queries(self.model, labelled, low, high, 1, seed=seed)
+        rng = np.random.default_rng([self.cfg.seed, self.flights, 5])
+        flown = np.array([w.psi for w in self.windows])
+        noise = rng.normal(0.0, JITTER, (CANDIDATES, len(low))) * (high - low) / 2
+        candidates = np.clip(flown[rng.integers(0, len(flown), CANDIDATES)] + noise, low, high)
+        first = candidates[rank_candidates(self.model, candidates, labelled, 1)]
         if n == 1:
             return first
-        slab_low, slab_high = low.copy(), high.copy()
-        slab_low[0] = max(low[0], first[0, 0] - SPEED_SLAB)
-        slab_high[0] = min(high[0], first[0, 0] + SPEED_SLAB)
-        rest = propose_queries(self.model, np.vstack([labelled, first]), slab_low, slab_high, n - 1, seed=seed + 1)
+        slab = candidates[np.abs(candidates[:, 0] - first[0, 0]) <= SPEED_SLAB]
+        rest = slab[rank_candidates(self.model, slab, np.vstack([labelled, first]), n - 1)]
         return np.vstack([first, rest])
 
     # ------------------------------------------------------------ questions
@@ -305,31 +324,15 @@ class Study:
                         "second": [b.source, b.robot, b.t_start], "prefer_first": prefer})
 
     def _pick_pairs(self, n: int) -> list[tuple[FlownWindow, FlownWindow]]:
-        """n pairs of rated training windows whose predicted trust is closest, not near-duplicates,
-        each window in at most one of them, none asked before."""
-        if n <= 0:
-            return []
+        """n pairs of rated training windows chosen by `active.rank_pairs` (the model least sure of
+        their order, about a level boundary), none asked before."""
+        asked = {frozenset((id(a), id(b))) for a, b, _ in self.asked.pairs}
         pool = [w for w, _ in self.asked.ratings]
-        if len(pool) < 2 or self.model is None:
+        if n <= 0 or len(pool) < 2 or self.model is None:
             return []
-        psi = np.array([w.psi for w in pool])
-        trust = self.model.predict(psi)
-        z = to_box_unit(psi)
-        i, j = np.triu_indices(len(pool), 1)
-        ok = np.linalg.norm(z[i] - z[j], axis=1) >= PAIR_MIN_GAP
-        asked = {(id(a), id(b)) for a, b, _ in self.asked.pairs} | {(id(b), id(a)) for a, b, _ in self.asked.pairs}
-        order = np.argsort(np.abs(trust[i] - trust[j]) + np.where(ok, 0.0, np.inf), kind="stable")
-        used: set[int] = set()
-        out = []
-        for k in order:
-            a, b = int(i[k]), int(j[k])
-            if not ok[k] or a in used or b in used or (id(pool[a]), id(pool[b])) in asked:
-                continue
-            out.append((pool[a], pool[b]))
-            used |= {a, b}
-            if len(out) == n:
-                break
-        return out
+        idx = rank_pairs(self.model, np.array([w.psi for w in pool]), n + len(asked))
+        fresh = [(pool[a], pool[b]) for a, b in idx if frozenset((id(pool[a]), id(pool[b]))) not in asked]
+        return fresh[:n]
 
     def _note(self, entry: dict) -> None:
         self._log.write(json.dumps(entry) + "\n")
@@ -366,5 +369,7 @@ class Study:
         self.asked.rounds.append({"after": what, "flights": self.flights, "questions": self.asked.count,
                                   "ratings": sum(lv is not None for _, lv in self.asked.ratings),
                                   "pairs": sum(p is not None for *_, p in self.asked.pairs),
-                                  "held_out_accuracy": acc})
+                                  "held_out_accuracy": acc,
+                                  "eval": None if self.evaluate is None or self.model is None
+                                  else self.evaluate(self.model)})
         return acc

@@ -1,0 +1,225 @@
+"""`trust-monitor study`: the whole teaching loop through real MAVLink (the fake SITL over loopback
+UDP), real MCAP files and a real feedback store, with a simulated operator and with one from a file."""
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common as mavlink
+
+from trust_monitor.cli import main
+from trust_monitor.default_model import random_behaviour
+from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET
+from trust_monitor.feedback import FeedbackStore
+from trust_monitor.model import STLModel
+from trust_monitor.operators import reference_operator
+from trust_monitor.teaching.answerers import Question, Quit, Shown, TerminalAnswerer
+from trust_monitor.teaching.calibration import Curve, isotonic
+from trust_monitor.teaching.flights import fly_study
+
+BUDGET = 30  # --quick
+# Proposed targets, once flown, land within this of the target (README: "study" section; measured
+# over quick studies of seeds 0..3: see there). Per feature, for 80 % of the targets.
+TOLERANCE = {"avg_speed": 1.0, "formation_error": 2.5, "heading_variance": 0.1}
+
+RULE_OPERATOR = '''
+class Rules:
+    """Distrusts loose formations and swaying headings; prefers the tidier window."""
+
+    def _badness(self, psi):
+        return psi["formation_error"] / 3.0 + psi["heading_variance"] / 0.2
+
+    def rate(self, psi):
+        b = self._badness(psi)
+        return 5 if b < 0.5 else 4 if b < 1.0 else 3 if b < 2.0 else 2 if b < 4.0 else 1
+
+    def prefer(self, psi_a, psi_b):
+        return 0 if self._badness(psi_a) <= self._badness(psi_b) else 1
+'''
+
+
+def rule_level(psi: np.ndarray) -> np.ndarray:
+    """The Rules operator's rating of psi (N, 3) rows, as level values."""
+    b = psi[:, 1] / 3.0 + psi[:, 2] / 0.2
+    key = np.select([b < 0.5, b < 1.0, b < 2.0, b < 4.0], [5, 4, 3, 2], 1)
+    return (key - 3) / 2.0
+
+
+def study(out: Path, operator: str, *extra: str) -> int:
+    return main(["study", "--operator", operator, "--quick", "--rerun", "off", "--out", str(out), *extra])
+
+
+@pytest.fixture(scope="module")
+def sim_study(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("study") / "sim"
+    assert study(out, "sim") == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def py_study(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("study")
+    (folder / "rules.py").write_text(RULE_OPERATOR)
+    out = folder / "py"
+    assert study(out, f"py:{folder / 'rules.py'}:Rules", "--seed", "1") == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def fresh_windows(tmp_path_factory) -> np.ndarray:
+    """ψ of two flights the studies never saw, with the studies' random behaviour (mostly tidy
+    vehicles, a loose third)."""
+    rng = np.random.default_rng(777)
+    folder = tmp_path_factory.mktemp("fresh") / "flights"
+    psi = []
+    for k in range(2):
+        speed = float(rng.uniform(1.0, 12.0))
+        params = {s: {"TM_CRUISE_SPD": speed, **random_behaviour(rng)} for s in range(1, 7)}
+        psi += [w.psi for w in fly_study(k, params, folder, seconds=100.0, speedup=100.0, seed=777 + k)[::3]]
+    return np.array(psi)
+
+
+def questions(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "questions.jsonl").read_text().splitlines()]
+
+
+def beats_untrained(out: Path, psi: np.ndarray, truth: np.ndarray) -> None:
+    """The study's model against untrained ones on held-out windows, `truth` the operator's levels:
+    at least twice as accurate as chance, at least as accurate as the best constant (the training
+    ratings' most frequent level: what a model fitted to a constant says; the held-out windows are
+    mostly of one level, so the constant is strong), and a clearly smaller level error than it."""
+    model = STLModel.load(out / "model.pt")
+    model.check_feature_set(ROBOT_SET)
+    held = {(q["source"], q["robot"], q["t_start"]) for q in questions(out) if q["role"] == "held_out"}
+    with FeedbackStore(out / "feedback.sqlite") as store:
+        train = [r.level for r in store.ratings() if (r.window.source, r.window.robot, r.window.t_start) not in held]
+        assert len(train) < len(store.ratings())
+    constant = Counter(train).most_common(1)[0][0]
+    pred = model.predict_level(psi)
+    accuracy, constant_accuracy = np.mean(pred == truth), np.mean(truth == constant)
+    error, constant_error = np.abs(pred - truth).mean(), np.abs(constant - truth).mean()
+    assert accuracy > 2 * 0.2 and accuracy >= constant_accuracy, (accuracy, constant_accuracy)
+    assert error < 0.8 * constant_error, (error, constant_error)
+
+
+def test_sim_study_flies_through_mavlink_and_mcap_and_spends_its_budget(sim_study):
+    flights = sorted((sim_study / "flights").glob("flight-*.mcap"))
+    assert len(flights) >= 3
+    for path in flights:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            topics = {c.topic for c in reader.get_summary().channels.values()}
+            assert {"/mavlink/rx", "/mavlink/tx", "/study/params", "/uav1/state"} <= topics
+            sets, echoes = set(), set()
+            parser = mavlink.MAVLink(None)
+            parser.robust_parsing = True
+            for _, channel, message in reader.iter_messages(topics=["/mavlink/rx", "/mavlink/tx"]):
+                for msg in parser.parse_buffer(message.data) or []:
+                    if msg.get_type() == "PARAM_SET" and channel.topic == "/mavlink/tx":
+                        sets.add((msg.target_system, msg.param_id))
+                    elif msg.get_type() == "PARAM_VALUE" and channel.topic == "/mavlink/rx":
+                        echoes.add((msg.get_srcSystem(), msg.param_id))
+            wanted = {(s, n) for s in range(1, 7) for n in ("TM_CRUISE_SPD", "TM_FORM_ERR", "TM_HDG_JIT")}
+            assert wanted <= sets and wanted <= echoes, path  # every parameter asked and echoed
+            (params,) = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/study/params"])]
+            assert set(params["echoed"]) == {str(s) for s in range(1, 7)}
+    asked = questions(sim_study)
+    assert len(asked) == BUDGET
+    assert Counter(q["role"] for q in asked)["held_out"] >= 3
+    assert any(q.get("target") for q in asked) and any(q["kind"] == "prefer" for q in asked)
+    with FeedbackStore(sim_study / "feedback.sqlite") as store:
+        ratings, prefs = store.ratings(), store.preferences()
+        assert len(ratings) + len(prefs) == BUDGET  # the simulated operator skips nothing
+        for r in ratings:
+            assert (sim_study / r.window.source).is_file() and 1 <= r.window.robot <= 6
+            assert set(r.window.features) == set(DEFAULT_FEATURES) and r.who == "sim"
+            assert r.window.t_end - r.window.t_start == pytest.approx(10.0, abs=0.5)
+        assert {r.model_version for r in ratings[-6:]} != {"unfitted"}  # asked by a trained model
+    report = (sim_study / "report.md").read_text()
+    for heading in ("Accuracy on the held-out answers", "Targets and realised features", "2-D Kolmogorov",
+                    "Distinction levels"):
+        assert heading in report
+
+
+def test_sim_study_model_beats_an_untrained_one_on_held_out_answers(sim_study, fresh_windows):
+    beats_untrained(sim_study, fresh_windows, reference_operator().bayes_level(fresh_windows))
+
+
+def test_py_operator_study_model_beats_an_untrained_one(py_study, fresh_windows):
+    asked = questions(py_study)
+    assert len(asked) == BUDGET
+    with FeedbackStore(py_study / "feedback.sqlite") as store:
+        assert {r.who for r in store.ratings()} == {"py:rules.py:Rules"}
+        prefs = store.preferences()
+        assert prefs and all(p.prefer_p == (p.p.features["formation_error"] / 3 + p.p.features["heading_variance"] / 0.2
+                                            <= p.q.features["formation_error"] / 3 + p.q.features["heading_variance"] / 0.2)
+                             for p in prefs)
+    beats_untrained(py_study, fresh_windows, rule_level(fresh_windows))
+
+
+@pytest.mark.parametrize("out", ["sim_study", "py_study"])
+def test_flown_targets_land_within_the_stated_tolerance(out, request):
+    flown = [q for q in questions(request.getfixturevalue(out)) if q.get("target")]
+    assert len(flown) >= 6
+    with FeedbackStore(request.getfixturevalue(out) / "feedback.sqlite") as store:
+        realised = {(r.window.source, r.window.robot, r.window.t_start): r.window.features for r in store.ratings()}
+    for name, tolerance in TOLERANCE.items():
+        errors = np.array([abs(realised[(q["source"], q["robot"], q["t_start"])][name] - q["target"][name])
+                           for q in flown])
+        assert np.mean(errors <= tolerance) >= 0.8, (name, np.round(errors, 2))
+
+
+def test_calibration_is_monotone_and_inverts():
+    p = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    f = np.array([0.1, 0.9, 0.8, 2.2, 3.1, 3.9])  # one violation, pooled
+    kp, kf = isotonic(p, f)
+    assert np.all(np.diff(kf) > 0) and len(kp) == 5
+    curve = Curve.fit("TM_FORM_ERR", p * 3, f * 3)  # parameter range 0..15
+    assert curve.knots_p[0] == 0 and curve.knots_p[-1] == 15
+    for target in (0.5, 3.0, 9.0, 11.0):
+        assert curve.realised(curve.parameter(target)) == pytest.approx(target, abs=1e-6)
+
+
+def test_terminal_answerer_takes_keys_skips_and_quits():
+    shown = (Shown("uav1, flight 0, 20-30 s", {"avg_speed": 5.0, "formation_error": 1.0, "heading_variance": 0.02},
+                   (0.3, 0.1, 0.5)),)
+    out = io.StringIO()
+    person = TerminalAnswerer(io.StringIO("x\n4\ns\nq\n"), out)
+    q = Question("rate", shown, 1, 10)
+    assert person.rate(q) == 0.5  # "x" is refused, then 4
+    assert person.rate(q) is None
+    with pytest.raises(Quit):
+        person.rate(q)
+    assert "avg_speed 5 m/s" in out.getvalue() and "trust +0.30 [+0.10, +0.50]" in out.getvalue()
+    pair = Question("prefer", shown * 2, 2, 10)
+    assert TerminalAnswerer(io.StringIO("2\n"), io.StringIO()).prefer(pair) is False
+    with pytest.raises(Quit):  # the end of input quits
+        TerminalAnswerer(io.StringIO(""), io.StringIO()).prefer(pair)
+
+
+@pytest.mark.parametrize("spec, says", [
+    ("bogus", "expected human, sim, sim:SEED or py:FILE:NAME"),
+    ("sim:x", "SEED must be an integer"),
+    ("py:nofile.py:Rules", "no file"),
+    ("py:{ops}:Missing", "has no 'Missing'"),
+    ("py:{ops}:Half", "lacks prefer()"),
+    ("py:{ops}", "expected py:FILE:NAME"),
+    ("py:{broken}:X", "failed to load: SyntaxError"),
+])
+def test_bad_operator_values_give_one_line(tmp_path, spec, says):
+    (tmp_path / "ops.py").write_text("class Half:\n    def rate(self, psi):\n        return 3\n")
+    (tmp_path / "broken.py").write_text("def (\n")
+    spec = spec.format(ops=tmp_path / "ops.py", broken=tmp_path / "broken.py")
+    proc = subprocess.run([sys.executable, "-m", "trust_monitor.cli", "study", "--operator", spec, "--quick",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], proc.stderr
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,291 @@
+"""`trust-monitor bench study`: does the study loop need fewer labels, and do preference pairs count?
+
+**Labels** (flown). Random flights (the study's random behaviour: mostly tidy vehicles, a loose
+third) are flown once: a *pool* of recorded windows and, from other flights, a *test* set. For each
+simulated operator (the benchmark population) and seed, two arms, both scored on the test windows and
+on points uniform over the feature box, against the operator's noiseless (Bayes) level:
+
+- *study*: `teaching.loop.Study` itself, flying what it proposes (6 random-flight ratings, then rounds
+  of 6 flown targets), no pairs, scored after every round;
+- *random*: the same operator rates n random windows of the pool.
+
+Runs of one operator are not independent, so each operator's runs are averaged first and the
+confidence intervals are over operators (t, 95 %). The target: the study at ≤ 30 labels reaches the
+random arm's accuracy at 60.
+
+**Preferences** (synthetic team ψ, the paper bench's raw flights; cheap, so many runs): 60 ratings,
+then 40 pairs, level accuracy with the pairs minus without, per arm (see `PAIR_ARMS`), with why: how
+many of the pairs the 60-rating model already ordered right, and how far apart in latent trust they
+were.
+
+Also the wall time of one `trust-monitor study --operator sim --quick`.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from trust_monitor.bench.runner import positive, results_folder, run_all
+from trust_monitor.bench.statistics import Estimate, PairedComparison
+
+HELP = "the study loop against rating random recorded windows; what preference pairs add"
+QUICK = {"operators": 3, "seeds": 1, "labels": 30, "pool_flights": 3, "test_flights": 2, "pair_seeds": 2}
+FULL = {"operators": 10, "seeds": 2, "labels": 60, "pool_flights": 8, "test_flights": 4, "pair_seeds": 5}
+FIRST = 6  # the study arm's random-flight ratings before its first active round
+RANDOM_SIZES = (6, 12, 18, 24, 30, 36, 42, 48, 54, 60)
+FLIGHT_S, SPEEDUP = 100.0, 100.0
+BOX_TEST = 1000
+PAIR_TEST, PAIR_POOL, RATINGS, PAIRS = 1000, 300, 60, 40
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = __doc__
+    parser.add_argument("--quick", action="store_true",
+                        help=f"CI-sized: {QUICK['operators']} operators × {QUICK['seeds']} seed, up to "
+                             f"{QUICK['labels']} labels, {QUICK['pair_seeds']} seeds of the pair runs")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="results folder (default logs/bench_study_<timestamp>)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="first seed (default 0)")
+    parser.add_argument("--jobs", type=positive, metavar="J", default=min(2, os.cpu_count() or 1),
+                        help="worker processes (default: 2, or 1 on a single core)")
+    parser.add_argument("--part", choices=("all", "labels", "pairs"), default="all",
+                        help="run only the flown label comparison or only the pair experiment (default all)")
+
+
+# ---------------------------------------------------------------- labels: flown
+
+@dataclass(frozen=True)
+class LabelRun:
+    operator: int
+    seed: int
+    labels: int
+    pool: np.ndarray  # (P, 3) recorded windows
+    test: np.ndarray  # (T, 3) windows of other flights
+    folder: Path
+
+
+def fly_random(n: int, seed: int, folder: Path, bar) -> np.ndarray:
+    """ψ of every third settled window of n random flights (the study's random behaviour)."""
+    from trust_monitor.default_model import random_behaviour
+    from trust_monitor.teaching.flights import TEAM_PARAM, fly_study
+
+    rng = np.random.default_rng([seed, 31])
+    rows = []
+    for k in range(n):
+        speed = float(rng.uniform(1.0, 12.0))
+        params = {s: {TEAM_PARAM: speed, **random_behaviour(rng)} for s in range(1, 7)}
+        rows += [w.psi for w in fly_study(k, params, folder, seconds=FLIGHT_S, speedup=SPEEDUP,
+                                          seed=seed * 1000 + k)[::3]]
+        bar.update()
+    return np.array(rows)
+
+
+def label_run(spec: LabelRun) -> dict:
+    """{"study": [(ratings, raw, box)], "random": [(n, raw, box)], "target_errors": (Q, 3)}."""
+    from trust_monitor.features import ROBOT_SET, feature_box
+    from trust_monitor.model import STLModel
+    from trust_monitor.operators import population
+    from trust_monitor.teaching.answerers import SimAnswerer
+    from trust_monitor.teaching.loop import Study, StudyConfig
+    from trust_monitor.teaching.report import target_errors
+
+    op = population(10)[spec.operator]
+    rng = np.random.default_rng([spec.seed, spec.operator, 3])
+    low, high = feature_box()
+    box = rng.uniform(low, high, (BOX_TEST, 3))
+    truth = {"raw": op.bayes_level(spec.test), "box": op.bayes_level(box)}
+
+    def evaluate(model) -> dict:
+        return {"raw": float(np.mean(model.predict_level(spec.test) == truth["raw"])),
+                "box": float(np.mean(model.predict_level(box) == truth["box"]))}
+
+    cfg = StudyConfig(budget=spec.labels + 3, seed=spec.seed, held_out_share=0.0, pair_share=0.0,
+                      random_share=FIRST / spec.labels, patience=10**6, seconds=FLIGHT_S, speedup=SPEEDUP)
+    study = Study(cfg, SimAnswerer(op, spec.seed, f"sim:{spec.operator}"), spec.folder, evaluate=evaluate)
+    try:
+        result = study.run()
+    finally:
+        study.store.close()
+    curve = [(r["ratings"], r["eval"]["raw"], r["eval"]["box"]) for r in result.asked.rounds if r["eval"]]
+    order = rng.permutation(len(spec.pool))
+    rated = spec.pool[order[:max(RANDOM_SIZES)]]
+    levels = op.rate(rated, rng)
+    random = []
+    for n in (n for n in RANDOM_SIZES if n <= max(spec.labels, 60)):
+        m = STLModel(seed=spec.seed, feature_set=ROBOT_SET).fit_levels(rated[:n], levels[:n])
+        scores = evaluate(m)
+        random.append((n, scores["raw"], scores["box"]))
+    return {"study": curve, "random": random, "target_errors": target_errors(result), "wall_s": result.wall_s}
+
+
+# ---------------------------------------------------------------- pairs: synthetic team ψ
+
+@dataclass(frozen=True)
+class PairArm:
+    name: str
+    method: str  # STLModel preset
+    pairs: str  # "random" raw flights, or "active" (active.rank_pairs over a pool of raw flights)
+    options: tuple = ()  # STLModel options, (name, value) pairs
+
+
+PAIR_ARMS = (
+    PairArm("paper: random pairs (the paper's formulation)", "paper", "random"),
+    PairArm("default: random pairs", "improved", "random"),
+    PairArm("default: active pairs", "improved", "active"),
+    PairArm("default, λ = 1: active pairs", "improved", "active", (("lam", 1.0),)),
+)
+
+
+@dataclass(frozen=True)
+class PairRun:
+    participant: int
+    seed: int
+
+
+def pair_run(spec: PairRun) -> dict:
+    """{arm name: (level accuracy without pairs, with, share of pairs ordered right before, mean |Δu|)}."""
+    from trust_monitor.active import rank_pairs
+    from trust_monitor.bench.flights import sample_raw_features
+    from trust_monitor.features import TEAM_SET
+    from trust_monitor.model import STLModel
+    from trust_monitor.operators import population
+
+    op = population(10)[spec.participant]
+    rng = np.random.default_rng([spec.seed, spec.participant, 55])
+    test = sample_raw_features(PAIR_TEST, rng)
+    bayes = op.bayes_level(test)
+    raw = sample_raw_features(RATINGS, rng)
+    levels = op.rate(raw, rng)
+    pool = sample_raw_features(PAIR_POOL, rng)
+    random_p, random_q = sample_raw_features(PAIRS, rng), sample_raw_features(PAIRS, rng)
+    out = {}
+    for arm in PAIR_ARMS:
+        m = STLModel(arm.method, seed=spec.seed * 1000 + spec.participant, feature_set=TEAM_SET,
+                     band_members=0, **dict(arm.options)).fit_levels(raw, levels)
+        before = float(np.mean(m.predict_level(test) == bayes))
+        if arm.pairs == "random":
+            p, q = random_p, random_q
+        else:
+            idx = rank_pairs(m, pool, PAIRS)
+            p, q = pool[idx[:, 0]], pool[idx[:, 1]]
+        answers = op.prefer(p, q, np.random.default_rng([spec.seed, spec.participant, 56]))
+        right = float(np.mean((m.predict(p) > m.predict(q)) == op.bayes_prefer(p, q)))
+        gap = float(np.mean(np.abs(op.utility(p) - op.utility(q))))
+        m = copy.deepcopy(m).fit_preferences(p, q, answers)
+        out[arm.name] = (before, float(np.mean(m.predict_level(test) == bayes)), right, gap)
+    return out
+
+
+# ---------------------------------------------------------------- the run and the report
+
+def run(args: argparse.Namespace) -> int:
+    preset = QUICK if args.quick else FULL
+    out = results_folder(args.out, "bench_study")
+    if out is None:
+        return 1
+    lines = [f"# `trust-monitor bench study{' --quick' if args.quick else ''}`", "",
+             f"Settings: seed {args.seed}, {args.jobs} worker process(es); the machine is shared "
+             f"(load average {os.getloadavg()[0]:.1f} at the start).", ""]
+    started = time.perf_counter()
+    if args.part in ("all", "labels"):
+        lines += _labels(preset, args, out)
+        lines += _quick_study_time(out)
+    if args.part in ("all", "pairs"):
+        lines += _pairs(preset, args)
+    lines += ["", f"Total wall time {time.perf_counter() - started:.0f} s."]
+    text = "\n".join(lines) + "\n"
+    try:
+        (out / "results.md").write_text(text)
+    except OSError as err:
+        print(f"bench: cannot write the results to {out}: {err.strerror or err}", file=sys.stderr)
+        return 1
+    print(text)
+    print(f"bench: wrote {out / 'results.md'}")
+    return 0
+
+
+def _labels(preset: dict, args, out: Path) -> list[str]:
+    n_flights = preset["pool_flights"] + preset["test_flights"]
+    with tqdm(total=n_flights, desc="recorded flights", unit="flight", file=sys.stderr) as bar:
+        pool = fly_random(preset["pool_flights"], args.seed, out / "pool" / "flights", bar)
+        test = fly_random(preset["test_flights"], args.seed + 500, out / "test" / "flights", bar)
+    specs = [LabelRun(i, args.seed + s, preset["labels"], pool, test, out / f"study_op{i}_s{args.seed + s}")
+             for i in range(preset["operators"]) for s in range(preset["seeds"])]
+    outs = run_all(specs, args.jobs, label_run)
+    lines = ["## Labels: the study loop against rating random recorded windows", "",
+             f"{preset['operators']} simulated operators × {preset['seeds']} seed(s); pool of {len(pool)} windows "
+             f"({preset['pool_flights']} flights), test {len(test)} windows ({preset['test_flights']} other flights) "
+             f"and {BOX_TEST} points uniform over the box; level accuracy (%) against the noiseless label, mean "
+             f"[95 % CI over operators].", "",
+             "| labels | study, recorded test | random, recorded test | study, box test | random, box test |",
+             "|---|---|---|---|---|"]
+    table = {}
+    for arm in ("study", "random"):
+        for spec, o in zip(specs, outs):
+            for n, raw, box in o[arm]:
+                table.setdefault((arm, n), {}).setdefault(spec.operator, []).append((raw, box))
+
+    def per_operator(arm, n, part):
+        cell = table.get((arm, n))
+        return None if cell is None else np.array([np.mean([v[part] for v in vals]) for _, vals in sorted(cell.items())])
+
+    sizes = sorted({n for _, n in table})
+    for n in sizes:
+        cells = [per_operator(arm, n, part) for part in (0, 1) for arm in ("study", "random")]
+        lines.append(f"| {n} | " + " | ".join("–" if c is None else Estimate.of(c).percent() for c in cells) + " |")
+    lines.append("")
+    best_random = max(n for arm, n in table if arm == "random")
+    for part, name in ((0, "recorded test"), (1, "box test")):
+        target = per_operator("random", best_random, part)
+        for n in (n for n in sizes if n <= 30 and per_operator("study", n, part) is not None):
+            cmp = PairedComparison.of(target, per_operator("study", n, part))
+            lines.append(f"- {name}: study at {n} labels − random at {best_random}: "
+                         f"{100 * cmp.difference.mean:+.1f} [{100 * cmp.difference.low:+.1f}, "
+                         f"{100 * cmp.difference.high:+.1f}] points ({cmp.wins} of {len(target)} operators better)")
+    errors = np.vstack([o["target_errors"] for o in outs])
+    lines += ["", f"Flown targets ({len(errors)}): |realised − target| median / 80th / 90th percentile: "
+              + "; ".join(f"{name} {np.percentile(errors[:, j], 50):.2f} / {np.percentile(errors[:, j], 80):.2f} / "
+                          f"{np.percentile(errors[:, j], 90):.2f}"
+                          for j, name in enumerate(("avg_speed m/s", "formation_error m", "heading_variance")))
+              + ".", f"Study arm wall time per run: median {np.median([o['wall_s'] for o in outs]):.0f} s.", ""]
+    return lines
+
+
+def _quick_study_time(out: Path) -> list[str]:
+    folder = out / "quick_study"
+    started = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "trust_monitor.cli", "study", "--operator", "sim", "--quick",
+                           "--rerun", "off", "--out", str(folder)], capture_output=True, text=True)
+    wall = time.perf_counter() - started
+    state = "ok" if proc.returncode == 0 else f"failed ({proc.stderr.strip().splitlines()[-1:]})"
+    return [f"Wall time of `trust-monitor study --operator sim --quick --rerun off`: {wall:.0f} s ({state}).", ""]
+
+
+def _pairs(preset: dict, args) -> list[str]:
+    specs = [PairRun(p, args.seed + s) for p in range(10) for s in range(preset["pair_seeds"])]
+    outs = run_all(specs, args.jobs, pair_run)
+    lines = ["## Preferences: what 40 pairs add to 60 ratings", "",
+             f"10 participants × {preset['pair_seeds']} seeds, synthetic team ψ (the paper bench's raw flights), "
+             f"{PAIR_TEST} test flights; level accuracy against the noiseless label. Δ = with − without the "
+             f"pairs, averaged per participant, mean [95 % CI over the 10 participants].", "",
+             "| arm | level, 60 ratings | Δ level, + 40 pairs | pairs the model already ordered right | mean latent gap of a pair |",
+             "|---|---|---|---|---|"]
+    for arm in PAIR_ARMS:
+        rows = {}
+        for spec, o in zip(specs, outs):
+            rows.setdefault(spec.participant, []).append(o[arm.name])
+        per = np.array([np.mean(v, axis=0) for _, v in sorted(rows.items())])  # (participants, 4)
+        delta = Estimate.of(per[:, 1] - per[:, 0])
+        lines.append(f"| {arm.name} | {Estimate.of(per[:, 0]).percent()} | {100 * delta.mean:+.1f} "
+                     f"[{100 * delta.low:+.1f}, {100 * delta.high:+.1f}] | {100 * per[:, 2].mean():.0f} % | "
+                     f"{per[:, 3].mean():.2f} |")
+    return lines
