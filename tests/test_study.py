@@ -181,8 +181,8 @@ def test_calibration_is_monotone_and_inverts():
     f = np.array([0.1, 0.9, 0.8, 2.2, 3.1, 3.9])  # one violation, pooled
     kp, kf = isotonic(p, f)
     assert np.all(np.diff(kf) > 0) and len(kp) == 5
-    curve = Curve.fit("TM_FORM_ERR", p * 3, f * 3)  # parameter range 0..15
-    assert curve.knots_p[0] == 0 and curve.knots_p[-1] == 15
+    curve = Curve.fit("TM_FORM_ERR", p * 2.5 + 1, f * 3, 0.0)  # parameter range 0..15, knots from 1
+    assert curve.knots_p[0] == 0 and curve.knots_p[-1] == 15 and curve.realised(0.0) == 0.0
     for target in (0.5, 3.0, 9.0, 11.0):
         assert curve.realised(curve.parameter(target)) == pytest.approx(target, abs=1e-6)
 

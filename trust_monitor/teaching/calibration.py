@@ -3,8 +3,11 @@
 For each feature its own parameter (avg_speed ← TM_CRUISE_SPD, formation_error ← TM_FORM_ERR,
 heading_variance ← TM_HDG_JIT): the realised feature of a (flight, robot) is the median over its
 settled windows, and the fit is a monotone non-decreasing piecewise-linear curve through those points
-(isotonic regression, pool-adjacent-violators), extended to the parameter's range with the slope of
-a straight-line fit. Nothing is assumed about the simulator's own mapping: the curve is refitted from
+(isotonic regression, pool-adjacent-violators), extended to the parameter's range: below the
+lowest value flown, linearly down to the feature box's low at the parameter's minimum (the one
+assumption, that a parameter at its minimum gives the feature's minimum; it matters only until a
+flight has been there), above the highest with the slope of a straight-line fit. Nothing else is
+assumed about the simulator's own mapping: the curve is refitted from
 every flight so far, and it absorbs what a table would miss (per-vehicle coupling through the robust
 team reference, corners and stops in the route, the wander's share of the speed).
 
@@ -18,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sitl_fake.params import BY_NAME
-from trust_monitor.features import DEFAULT_FEATURES, to_box_unit
+from trust_monitor.features import DEFAULT_FEATURES, feature_box, to_box_unit
 from trust_monitor.teaching.flights import PARAMS, FlownWindow
 
 MIN_POINTS = 3
@@ -49,16 +52,17 @@ class Curve:
     knots_f: np.ndarray  # (K,) non-decreasing realised feature values
 
     @classmethod
-    def fit(cls, param: str, p: np.ndarray, f: np.ndarray) -> "Curve":
+    def fit(cls, param: str, p: np.ndarray, f: np.ndarray, feature_low: float) -> "Curve":
+        """Knots through (p, f) (N,) each; below the lowest parameter flown, a straight line down to
+        `feature_low` at the parameter's minimum; above the highest, the slope of a straight-line
+        fit of all points."""
         spec = BY_NAME[param]
         kp, kf = isotonic(np.asarray(p, float), np.asarray(f, float))
-        slope = max(np.polyfit(p, f, 1)[0], 1e-6) if np.ptp(p) > 0 else 1e-6
-        lo = kf[0] - slope * (kp[0] - spec.lo) if kp[0] > spec.lo else None
-        hi = kf[-1] + slope * (spec.hi - kp[-1]) if kp[-1] < spec.hi else None
-        if lo is not None:
-            kp, kf = np.concatenate([[spec.lo], kp]), np.concatenate([[lo], kf])
-        if hi is not None:
-            kp, kf = np.concatenate([kp, [spec.hi]]), np.concatenate([kf, [hi]])
+        if kp[0] > spec.lo:
+            kp, kf = np.concatenate([[spec.lo], kp]), np.concatenate([[min(feature_low, kf[0] - 1e-6)], kf])
+        if kp[-1] < spec.hi:
+            slope = max(np.polyfit(p, f, 1)[0], 1e-6) if np.ptp(p) > 0 else 1e-6
+            kp, kf = np.concatenate([kp, [spec.hi]]), np.concatenate([kf, [kf[-1] + slope * (spec.hi - kp[-1])]])
         return cls(param, kp, kf)
 
     def realised(self, p) -> np.ndarray:
@@ -86,7 +90,8 @@ class Calibration:
             raise ValueError(f"calibration needs windows of at least {MIN_POINTS} flown robots, got {len(groups)}")
         p = np.array([[g[0].params[n] for n in PARAMS] for g in groups.values()])
         f = np.array([np.median([w.psi for w in g], axis=0) for g in groups.values()])
-        return cls(tuple(Curve.fit(name, p[:, j], f[:, j]) for j, name in enumerate(PARAMS)), len(groups))
+        low, _ = feature_box(DEFAULT_FEATURES)
+        return cls(tuple(Curve.fit(name, p[:, j], f[:, j], low[j]) for j, name in enumerate(PARAMS)), len(groups))
 
     def parameters(self, target: np.ndarray) -> dict[str, float]:
         """target ψ (F,) -> {parameter name: value}."""
