@@ -15,6 +15,7 @@ _LAZY = {
     "PRESETS": "trust_monitor.model",
     "propose_queries": "trust_monitor.active",
     "rank_candidates": "trust_monitor.active",
+    "rank_pairs": "trust_monitor.active",
     "FeedbackStore": "trust_monitor.feedback",
     "Rating": "trust_monitor.feedback",
     "Preference": "trust_monitor.feedback",

@@ -13,6 +13,7 @@ import importlib
 BENCHMARKS: dict[str, str] = {
     "paper": "trust_monitor.bench.paper",
     "uncertainty": "trust_monitor.bench.uncertainty",
+    "study": "trust_monitor.bench.study",
 }
 DEFAULT = next(iter(BENCHMARKS))
 

@@ -141,7 +141,10 @@ PAIR_ARMS = (
     PairArm("paper: random pairs (the paper's formulation)", "paper", "random"),
     PairArm("default: random pairs", "improved", "random"),
     PairArm("default: active pairs", "improved", "active"),
+    PairArm("default, λ = 1: random pairs", "improved", "random", (("lam", 1.0),)),
     PairArm("default, λ = 1: active pairs", "improved", "active", (("lam", 1.0),)),
+    PairArm("default, λ = 30, β = 10 fixed: active pairs", "improved", "active",
+            (("lam", 30.0), ("temperature", "fixed"), ("beta", 10.0))),
 )
 
 
