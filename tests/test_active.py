@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trust_monitor import STLModel, propose_queries, rank_candidates
+from trust_monitor import STLModel, propose_queries, rank_candidates, rank_pairs
 from trust_monitor.bench.flights import sample_raw_features
-from trust_monitor.features import feature_box
+from trust_monitor.features import TEAM_SET, feature_box, to_box_unit
 from trust_monitor.levels import boundary_distance
 from trust_monitor.operators import easy_operator
 
@@ -138,3 +138,20 @@ def test_bad_options_are_refused(fitted):
     assert len(rank_candidates(m, psi, [], 3)) == 3
     with pytest.raises(ValueError, match="low < high"):
         propose_queries(m, psi, HIGH, LOW, 3)
+
+
+def test_rank_pairs_picks_pairs_the_model_is_unsure_of():
+    rng = np.random.default_rng(3)
+    low, high = feature_box()
+    psi = rng.uniform(low, high, (60, 3))
+    m = STLModel(seed=0, feature_set=TEAM_SET, band_members=0).fit_levels(psi, easy_operator().bayes_level(psi))
+    pool = rng.uniform(low, high, (200, 3))
+    idx = rank_pairs(m, pool, 20)
+    assert idx.shape == (20, 2) and len(set(idx.ravel())) == 40  # each candidate at most once
+    t = m.predict(pool)
+    gap = np.abs(t[idx[:, 0]] - t[idx[:, 1]])
+    random_gap = np.abs(t[rng.integers(0, 200, 200)] - t[rng.integers(0, 200, 200)])
+    assert np.median(gap) < 0.25 * np.median(random_gap)
+    assert np.median(boundary_distance((t[idx[:, 0]] + t[idx[:, 1]]) / 2)) < 0.1
+    z = to_box_unit(pool)
+    assert np.all(np.linalg.norm(z[idx[:, 0]] - z[idx[:, 1]], axis=1) >= 0.25)
