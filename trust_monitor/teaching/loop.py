@@ -272,7 +272,9 @@ class Study:
         first = candidates[rank_candidates(self.model, candidates, labelled, 1)]
         if n == 1:
             return first
-        slab = candidates[np.abs(candidates[:, 0] - first[0, 0]) <= SPEED_SLAB]
+        apart = np.abs(candidates[:, 0] - first[0, 0])
+        # the slab, or the n - 1 nearest in speed where it holds fewer (a first target at an edge)
+        slab = candidates[np.argsort(apart, kind="stable")[:max(n - 1, int((apart <= SPEED_SLAB).sum()))]]
         rest = slab[rank_candidates(self.model, slab, np.vstack([labelled, first]), n - 1)]
         return np.vstack([first, rest])
 
