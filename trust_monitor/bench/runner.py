@@ -31,6 +31,17 @@ def results_folder(out: Path | None, prefix: str) -> Path | None:
     return out
 
 
+def write_results(out: Path, text: str) -> Path | None:
+    """out/results.md with `text`; None (after a one-line error) if it cannot be written."""
+    path = out / "results.md"
+    try:
+        path.write_text(text)
+    except OSError as err:  # disk full, or the folder changed under the run
+        print(f"bench: cannot write the results to {out}: {err.strerror or err}", file=sys.stderr)
+        return None
+    return path
+
+
 def run_all(specs: list, jobs: int, fn) -> list:
     """fn over specs with a progress bar on stderr, in run order; in-process when jobs == 1.
 

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from trust_monitor.bench.runner import positive, results_folder, run_all
+from trust_monitor.bench.runner import positive, results_folder, run_all, write_results
 from trust_monitor.bench.statistics import Estimate, PairedComparison
 
 HELP = "the study loop against rating random recorded windows; what preference pairs add"
@@ -206,13 +206,11 @@ def run(args: argparse.Namespace) -> int:
         lines += _pairs(preset, args)
     lines += ["", f"Total wall time {time.perf_counter() - started:.0f} s."]
     text = "\n".join(lines) + "\n"
-    try:
-        (out / "results.md").write_text(text)
-    except OSError as err:
-        print(f"bench: cannot write the results to {out}: {err.strerror or err}", file=sys.stderr)
+    path = write_results(out, text)
+    if path is None:
         return 1
     print(text)
-    print(f"bench: wrote {out / 'results.md'}")
+    print(f"bench: wrote {path}")
     return 0
 
 

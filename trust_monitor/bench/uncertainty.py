@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trust_monitor.bench.runner import positive, results_folder, run_all
+from trust_monitor.bench.runner import positive, results_folder, run_all, write_results
 
 HELP = "check the trust band: errors where it is wide, coverage of the noiseless trust"
 QUICK = {"runs": 4, "test_size": 1000, "timing_repeats": 50}
@@ -83,11 +83,8 @@ def run(args: argparse.Namespace) -> int:
                 f"--seed {args.seed} --jobs {args.jobs}; {specs[0].test_size} held-out points per set; "
                 f"{wall:.0f} s.")
     text = markdown(outs, settings, timings(preset["timing_repeats"], args.seed))
-    try:
-        path = out / "results.md"
-        path.write_text(text)
-    except OSError as err:
-        print(f"bench: cannot write the results to {out}: {err.strerror or err}", file=sys.stderr)
+    path = write_results(out, text)
+    if path is None:
         return 1
     print(text)
     print(f"bench: {runs} runs in {wall:.0f} s; wrote {path}")
