@@ -77,7 +77,8 @@ def markdown(result: StudyResult, command: str) -> str:
         lines += ["", "| target | realised | parameters asked |", "|---|---|---|"]
         for t, w in asked.targets:
             params = ", ".join(f"{k} {v:.2f}" for k, v in sorted(w.params.items()))
-            lines.append(f"| {_psi(t)} | {_psi(w.psi)} (uav{w.robot}, flight {w.flight}) | {params} |")
+            who = "team" if w.robot == 0 else f"uav{w.robot}"
+            lines.append(f"| {_psi(t)} | {_psi(w.psi)} ({who}, flight {w.flight}) | {params} |")
     else:
         lines.append("No target was flown.")
     if result.calibration is not None:
