@@ -16,6 +16,7 @@ _LAZY = {
     "custom_feature_set": "trust_monitor.model",
     "propose_queries": "trust_monitor.active",
     "rank_candidates": "trust_monitor.active",
+    "rank_pairs": "trust_monitor.active",
     "FeedbackStore": "trust_monitor.feedback",
     "Rating": "trust_monitor.feedback",
     "Preference": "trust_monitor.feedback",

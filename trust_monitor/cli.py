@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "recover": ("bridge.commands.recover", "rebuild a cut-short MCAP file from its complete chunks"),
     "rate": ("trust_monitor.commands.rate", "rate recorded flights' windows offline (answers go to the feedback store)"),
     "train": ("trust_monitor.commands.train", "train a trust model from feedback stores, with a held-out report"),
+    "study": ("trust_monitor.commands.study", "teach the monitor an operator's trust: fly, ask, train, propose, fly again"),
     "bench": ("trust_monitor.bench.cli", "reproduce the paper's experiments with simulated operators"),
 }
 

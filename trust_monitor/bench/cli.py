@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, str] = {
     "uncertainty": "trust_monitor.bench.uncertainty",
     "escalation": "trust_monitor.bench.escalation",
     "load": "trust_monitor.bench.load",
+    "study": "trust_monitor.bench.study",
 }
 DEFAULT = next(iter(BENCHMARKS))
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trust_monitor.bench.runner import add_run_options, results_folder, run_all
+from trust_monitor.bench.runner import add_run_options, results_folder, run_all, write_results
 
 HELP = "check the trust band: errors where it is wide, coverage of the noiseless trust"
 QUICK = {"runs": 4, "test_size": 1000, "timing_repeats": 50}
@@ -76,11 +76,8 @@ def run(args: argparse.Namespace) -> int:
                 f"Runs took {wall:.0f} s; load average {load_before:.1f} at the start, "
                 f"{os.getloadavg()[0]:.1f} at the end (the machine is shared, so times are noisy).")
     text = markdown(outs, settings, timings(preset["timing_repeats"], args.seed))
-    try:
-        path = out / "results.md"
-        path.write_text(text)
-    except OSError as err:
-        print(f"bench: cannot write the results to {out}: {err.strerror or err}", file=sys.stderr)
+    path = write_results(out, text)
+    if path is None:
         return 1
     print(text)
     print(f"bench: {runs} runs in {wall:.0f} s; wrote {path}")
