@@ -22,6 +22,7 @@ Dropped frames are never returned, so nothing downstream sees them.
 from __future__ import annotations
 
 import re
+import struct
 from collections import namedtuple
 from dataclasses import dataclass, fields
 

@@ -40,7 +40,7 @@ from trust_monitor.feedback import FeedbackStore, Preference, Rating, WindowRef
 from trust_monitor.model import STLModel
 from trust_monitor.teaching.answerers import Question, Quit, Shown
 from trust_monitor.teaching.calibration import Calibration, nearest_window
-from trust_monitor.teaching.flights import PARAMS, TEAM_PARAM, FlownWindow, fly_study, trajectory
+from trust_monitor.teaching.flights import TEAM_PARAM, FlownWindow, fly_study, trajectory
 
 SPEED_SLAB = 0.75  # m/s either side of a flight's first target speed
 CANDIDATES, JITTER = 4096, 0.15  # active targets: flown windows moved by N(0, JITTER) box units
