@@ -125,3 +125,40 @@ def _feedback_messages(path: Path) -> list[bytes]:
     recover(path, fixed)
     with open(fixed, "rb") as f:
         return [m.data for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/operator/feedback"]
+
+
+@pytest.mark.parametrize("keys", [b"\x03", b"quit\r"])
+def test_ctrl_c_or_quit_at_the_prompt_ends_live_and_finishes_the_files(tmp_path, keys):
+    """In a real terminal (a pty): the prompt, then Ctrl-C (or `quit`) ends the whole monitor."""
+    import pty
+    import select
+
+    out = tmp_path / "run.mcap"
+    master, slave = pty.openpty()
+    os.set_blocking(master, False)
+    proc = subprocess.Popen([*LIVE, "--out", str(out), "--feedback", str(tmp_path / "f.sqlite"), "--rerun", "off"],
+                            stdin=slave, stdout=slave, stderr=slave, cwd=REPO, start_new_session=True,
+                            env={**os.environ, "TERM": "xterm", "COLUMNS": "120", "LINES": "40"})
+    os.close(slave)
+    seen, deadline = b"", time.monotonic() + 90
+    try:
+        while b"trust>" not in seen and b"low_trust" not in seen and time.monotonic() < deadline:
+            if select.select([master], [], [], 0.5)[0]:
+                try:
+                    seen += os.read(master, 65536)
+                except OSError:
+                    break
+            if b"\x1b[6n" in seen:  # prompt_toolkit asks where the cursor is: answer as a terminal does
+                os.write(master, b"\x1b[1;1R")
+                seen = seen.replace(b"\x1b[6n", b"")
+        assert b"trust>" in seen, seen[-2000:]
+        time.sleep(2.0)
+        os.write(master, keys)
+        code = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        os.close(master)
+    assert code == 0
+    reader = McapRawReader(out)
+    assert sum(1 for _ in reader) > 100 and reader.cut_short is None  # finished, not cut short

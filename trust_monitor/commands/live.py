@@ -162,8 +162,9 @@ def run(args: argparse.Namespace) -> int:
             worker.start()
             run_operator(LiveMonitor(monitor, session.guidance, str(out), retrainer), store, recorder.write,
                          stop=done, on_event=view.on_event if view else None, **operator_options(args))
-            if not done.is_set():
-                session.stop.set("quit")  # the operator quit: end the ingest loop
+            # the operator quit (quit, Ctrl-C or Ctrl-D at the prompt set `done` too), or the ingest loop
+            # ended: either way it must end now (a no-op if it has)
+            session.stop.set("quit" if "why" not in result else "end")
             worker.join()
             if "error" in result:
                 raise result["error"]
