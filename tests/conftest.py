@@ -7,7 +7,6 @@ suite as a fresh clone without the folder does.
 from __future__ import annotations
 
 import os
-import socket
 from pathlib import Path
 
 import pytest
@@ -15,6 +14,7 @@ import pytest
 from bridge.frames import RawChunk
 from bridge.synthetic import team_stream
 from bridge.tlog import write_chunks
+from trust_monitor.sitl_flights import free_udp_port  # noqa: F401  (tests import it from here)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("TEST_SHARED_DIR") or REPO.parent / "shared")
@@ -32,13 +32,6 @@ def team_tlog(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("team") / "team.tlog"
     write_chunks(team_chunks(), path)
     return path
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago (the kernel picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from trust_monitor.active import rank_candidates
-from trust_monitor.features import to_box_unit
 from trust_monitor.scoring import TrustRecord
 
 TOPIC = "/trust/questions"
@@ -118,6 +117,4 @@ class QuestionPicker:
             return True
         if len(labelled) == 0:
             return True
-        names = self.model.features
-        gap = np.sqrt(((to_box_unit(labelled, names) - to_box_unit(r.psi[None], names)) ** 2).sum(axis=1)).min()
-        return bool(gap > c.far)
+        return bool(self.model.rated_distance(r.psi[None])[0] > c.far)

@@ -32,7 +32,7 @@ from typing import BinaryIO
 from bridge.commands import UsageError, add_signing_arguments, command, inspect, signing_options
 from bridge.guidance import Guidance, Sender
 from bridge.ingest import Ingest, IngestConfig
-from bridge.links import Link, LinkError, LinkSet, open_link
+from bridge.links import Link, LinkError, LinkSet, UdpLink, open_link
 from bridge.mcap_log import Recorder, default_log_path
 from bridge.signing import STATE_FILE, keep_timestamps
 
@@ -108,9 +108,10 @@ def record_links(links: LinkSet, ingest: Ingest, recorder: Recorder, *, duration
     return summary
 
 
-def open_port_block(n: int, host: str = "127.0.0.1") -> tuple[int, list[Link]]:
+def open_port_block(n: int, host: str = "127.0.0.1", kernel_time: bool = False) -> tuple[int, list[Link]]:
     """Listen on n consecutive free UDP ports; returns (first port, links). Binding them is the test
-    of freedom, so no other process can take one between the choice and the use."""
+    of freedom, so no other process can take one between the choice and the use. `kernel_time`: the
+    links stamp chunks with the kernel's receive time (UdpLink; latency benchmarks)."""
     for _ in range(_PORT_TRIES):
         probe = open_link(f"udpin:{host}:0")
         base = probe.local_port
@@ -118,7 +119,9 @@ def open_port_block(n: int, host: str = "127.0.0.1") -> tuple[int, list[Link]]:
         links: list[Link] = []
         try:
             for i in range(n):
-                links.append(open_link(f"udpin:{host}:{base + i}"))
+                port = base + i
+                links.append(UdpLink(f"udpin:{host}:{port}", host, port, True, kernel_time=kernel_time)
+                             if kernel_time else open_link(f"udpin:{host}:{port}"))
             return base, links
         except LinkError:
             for link in links:

@@ -27,7 +27,7 @@ from bridge.bench_logs import write_recording
 from bridge.commands.record import StopFlag, open_port_block, start_fake_sitl
 from bridge.guidance import Guidance, Sender
 from bridge.ingest import Ingest, IngestConfig
-from bridge.links import LinkSet, UdpLink
+from bridge.links import LinkSet
 from bridge.mcap_log import Recorder
 from bridge.replay import replay
 from trust_monitor.commands.replay import rescore
@@ -68,13 +68,9 @@ class _Latency:
 
 
 def live(vehicles: int, seconds: float, warmup: float, model, record: bool = True) -> dict:
-    ports = min(vehicles, 10)
-    probe_base, probe = open_port_block(ports)  # find a free block, then reopen it with kernel time stamps
-    for link in probe:
-        link.close()
-    links = LinkSet([UdpLink(f"udpin:127.0.0.1:{probe_base + i}", "127.0.0.1", probe_base + i, True,
-                             kernel_time=True) for i in range(ports)])
-    child = start_fake_sitl(vehicles, 1.0, 0, probe_base)
+    base, opened = open_port_block(min(vehicles, 10), kernel_time=True)
+    links = LinkSet(opened)
+    child = start_fake_sitl(vehicles, 1.0, 0, base)
     stop = StopFlag()
     child.watch(stop)
     ingest = Ingest(IngestConfig())
