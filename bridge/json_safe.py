@@ -16,8 +16,13 @@ def plain(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+_PLAIN = (str, int, bool, type(None))  # exact types, checked first: most values are these
+
+
 def json_safe(obj: Any) -> Any:
     """`obj` with every non-finite float replaced by None, recursively."""
+    if type(obj) in _PLAIN:
+        return obj
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):

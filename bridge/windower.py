@@ -167,8 +167,7 @@ class Windower:
         limits = self._limits(live, final)
         out: list[Window] = []
         while True:
-            due = {s: self.tracks[s].k for s, lim in limits.items()
-                   if self.tracks[s].k is not None and self.tracks[s].k * hop <= lim}
+            due = {s: tr.k for s, tr, lim in limits if tr.k is not None and tr.k * hop <= lim}
             if not due:
                 break
             k = min(due.values())
@@ -185,20 +184,18 @@ class Windower:
     def _first_k(self, t: float) -> int:
         return math.ceil((t + self.config.window_s) / self.config.hop_s - 1e-9)
 
-    def _limits(self, live: Collection[int], final: bool) -> dict[int, float]:
-        """Team time up to which each robot's windows may be cut."""
-        limits = {s: tr.latest for s, tr in self.tracks.items() if len(tr)}
+    def _limits(self, live: Collection[int], final: bool) -> list[tuple[int, Track, float]]:
+        """(sysid, track, team time up to which its windows may be cut) for each robot with samples.
+        Runs for every sample that passes a window end: two plain passes over the robots."""
         if final:
-            return limits
-        held = {s: lim for s, lim in limits.items() if s in live}
-        if held:
-            top = max(held.values())
-            sync = [lim for lim in held.values() if lim >= top - self.config.max_lag_s]
-            watermark = min(sync)
-            for s, lim in held.items():
-                if lim >= top - self.config.max_lag_s:
-                    limits[s] = watermark
-        return limits
+            return [(s, tr, tr.latest) for s, tr in self.tracks.items() if len(tr)]
+        held = [tr.latest for s, tr in self.tracks.items() if s in live and len(tr)]
+        if not held:
+            return [(s, tr, tr.latest) for s, tr in self.tracks.items() if len(tr)]
+        floor = max(held) - self.config.max_lag_s  # further behind: out of sync
+        watermark = min(x for x in held if x >= floor)
+        return [(s, tr, watermark if s in live and tr.latest >= floor else tr.latest)
+                for s, tr in self.tracks.items() if len(tr)]
 
     def _next(self, tr: Track, k: int) -> None:
         """Move a robot's cursor past window k. If the next window has no sample (a silence of about

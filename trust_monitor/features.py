@@ -75,39 +75,36 @@ OWN_COURSE_S = 5.0  # ... or, with fewer than MIN_TEAM headings, the robot's own
 
 # ---------------------------------------------------------------- pure feature functions (arrays in)
 
-def avg_speed(vel: np.ndarray) -> float:
-    """vel (T, 3) m/s -> mean speed, m/s; NaN rows are ignored (NaN if none is left)."""
-    speed = np.linalg.norm(np.asarray(vel, dtype=float), axis=-1)
-    return _nanmean(speed)
+def avg_speed(vel: np.ndarray) -> np.ndarray:
+    """vel (..., T, 3) m/s -> (...) mean speed over T, m/s; NaN rows are ignored (NaN if none is left)."""
+    return _nanmean_last(np.linalg.norm(np.asarray(vel, dtype=float), axis=-1))
 
 
-def formation_error(pos: np.ndarray, ref: np.ndarray, slot: np.ndarray) -> float:
+def formation_error(pos: np.ndarray, ref: np.ndarray, slot: np.ndarray) -> np.ndarray:
     """RMS of |pos − slot − ref| over the instants where both are known, m.
 
-    pos (T, 3): the robot's positions; ref (T, 3): the team reference c at the same times; slot (3,)
-    the robot's slot (known or estimated). NaN if no instant has both.
+    pos (..., T, 3): the robots' positions; ref (T, 3): the team reference c at the same times;
+    slot (..., 3) each robot's slot (known or estimated) -> (...); NaN where no instant has both.
     """
-    dev = np.asarray(pos, dtype=float) - np.asarray(slot, dtype=float) - np.asarray(ref, dtype=float)
-    dev = dev[np.isfinite(dev).all(axis=1)]
-    return float(np.sqrt(np.mean(np.sum(dev**2, axis=1)))) if len(dev) else float("nan")
+    dev = np.asarray(pos, dtype=float) - np.asarray(slot, dtype=float)[..., None, :] - np.asarray(ref, dtype=float)
+    sq = np.sum(dev**2, axis=-1)  # NaN where any coordinate is unknown
+    return np.sqrt(_nanmean_last(sq))
 
 
-def circular_variance(angle: np.ndarray) -> float:
-    """angle (T,) rad -> circular variance 1 - R in [0, 1], R = |mean e^{i·angle}|; NaN ignored."""
+def circular_variance(angle: np.ndarray) -> np.ndarray:
+    """angle (..., T) rad -> (...) circular variance 1 - R in [0, 1], R = |mean e^{i·angle}| over T;
+    NaN angles ignored (NaN if none is left)."""
     a = np.asarray(angle, dtype=float)
-    a = a[np.isfinite(a)]
-    if len(a) == 0:
-        return float("nan")
-    r = np.hypot(np.cos(a).mean(), np.sin(a).mean())
-    return float(np.clip(1.0 - r, 0.0, 1.0))
+    r = np.hypot(_nanmean_last(np.cos(a)), _nanmean_last(np.sin(a)))
+    return np.clip(1.0 - r, 0.0, 1.0)[()]
 
 
-def heading_variance(heading: np.ndarray, course: np.ndarray, t: np.ndarray) -> float:
-    """Circular variance of the heading's deviation from the team's course, 0..1.
+def heading_variance(heading: np.ndarray, course: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Circular variance of the headings' deviation from the team's course, 0..1.
 
-    heading (T,) rad; course (T,) the team's course at the same times (TeamReference.heading), NaN
-    where unknown: there the robot's own centred OWN_COURSE_S moving circular mean stands in;
-    t (T,) s, increasing.
+    heading (..., T) rad -> (...); course (T,) the team's course at the same times
+    (TeamReference.heading), NaN where unknown: there each robot's own centred OWN_COURSE_S moving
+    circular mean stands in; t (T,) s, increasing.
     """
     h = np.asarray(heading, dtype=float)
     course = np.asarray(course, dtype=float)
@@ -118,14 +115,15 @@ def heading_variance(heading: np.ndarray, course: np.ndarray, t: np.ndarray) -> 
 
 
 def moving_circular_mean(angle: np.ndarray, t: np.ndarray, width_s: float) -> np.ndarray:
-    """angle (T,) rad at times t (T,) -> (T,) the circular mean of the angles within ±width_s/2 of
-    each time (NaN angles ignored; NaN where none is known). O(T) by cumulative sums."""
+    """angle (..., T) rad at times t (T,) -> (..., T) the circular mean of the angles within ±width_s/2
+    of each time (NaN angles ignored; NaN where none is known). O(T) by cumulative sums."""
     known = np.isfinite(angle)
-    c = np.concatenate([[0.0], np.cumsum(np.where(known, np.cos(angle), 0.0))])
-    s = np.concatenate([[0.0], np.cumsum(np.where(known, np.sin(angle), 0.0))])
+    zero = np.zeros((*np.shape(angle)[:-1], 1))
+    c = np.concatenate([zero, np.cumsum(np.where(known, np.cos(angle), 0.0), axis=-1)], axis=-1)
+    s = np.concatenate([zero, np.cumsum(np.where(known, np.sin(angle), 0.0), axis=-1)], axis=-1)
     lo = np.searchsorted(t, t - width_s / 2, side="left")
     hi = np.searchsorted(t, t + width_s / 2, side="right")
-    cs, sn = c[hi] - c[lo], s[hi] - s[lo]
+    cs, sn = c[..., hi] - c[..., lo], s[..., hi] - s[..., lo]
     return np.where((cs != 0) | (sn != 0), np.arctan2(sn, cs), np.nan)
 
 
@@ -139,20 +137,32 @@ def robust_location(x: np.ndarray, min_radius: float) -> np.ndarray:
     does not make the reference jump); the median where every robot is beyond. With fewer than
     MIN_TEAM robots at an instant, the plain mean of those present; NaN where none is.
     """
-    valid = np.isfinite(x).all(axis=-1)  # (T, R)
+    ones = np.ones(x.shape[-1])  # sums over the few coordinates as matmuls: numpy's fastest path here
+    valid = np.isfinite(x @ ones)  # (T, R): finite only if every coordinate is
     n = valid.sum(axis=1)  # (T,)
-    med = _nanmedian_robots(np.where(valid[..., None], x, np.nan), n)  # (T, D)
-    dist = np.linalg.norm(x - med[:, None, :], axis=-1)  # (T, R), NaN where not valid
+    every = bool(valid.all())
+    med = np.median(x, axis=1) if every else _nanmedian_robots(np.where(valid[..., None], x, np.nan), n)
+    off = x - med[:, None, :]
+    dist = np.sqrt((off * off) @ ones)  # (T, R), NaN where not valid
     # one radius for the whole window, from every robot-instant: an instant's own median distance
     # flickers (three robots of a swaying team can be close together at one instant)
     pooled = dist[valid & (n >= MIN_TEAM)[:, None]]
-    radius = max(min_radius, INLIER_K * float(np.median(pooled))) if len(pooled) else min_radius
+    radius = max(min_radius, INLIER_K * _median(pooled)) if len(pooled) else min_radius
     weight = np.where(n[:, None] < MIN_TEAM, 1.0, np.clip(2.0 - dist / radius, 0.0, 1.0))
-    weight = np.where(valid, weight, 0.0)
-    total = (weight[..., None] * np.where(valid[..., None], x, 0.0)).sum(axis=1)
+    weight[~valid] = 0.0
+    total = np.matmul(weight[:, None, :], x if every else np.where(valid[..., None], x, 0.0))[:, 0]
     w = weight.sum(axis=1)[:, None]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(w > 0, total / w, med)  # every robot far out at one instant: the median
+
+
+def _median(v: np.ndarray) -> float:
+    """v (N,), N > 0 -> its median (np.median's value, by a partial sort)."""
+    k = len(v) // 2
+    if len(v) % 2:
+        return float(np.partition(v, k)[k])
+    part = np.partition(v, (k - 1, k))
+    return 0.5 * float(part[k - 1] + part[k])
 
 
 def _nanmedian_robots(x: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -166,9 +176,13 @@ def _nanmedian_robots(x: np.ndarray, n: np.ndarray) -> np.ndarray:
     return med
 
 
-def _nanmean(x: np.ndarray) -> float:
-    x = x[np.isfinite(x)]
-    return float(x.mean()) if len(x) else float("nan")
+def _nanmean_last(x: np.ndarray) -> np.ndarray:
+    """x (..., T) -> (...) the mean of the finite values over the last axis (NaN where none is);
+    a scalar for x (T,). np.nanmean without its all-NaN warning."""
+    known = np.isfinite(x)
+    n = known.sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (np.where(known, x, 0.0).sum(axis=-1) / n)[()]
 
 
 # ---------------------------------------------------------------- the team reference
@@ -239,13 +253,18 @@ def rms(values: np.ndarray) -> float:
 
 def mean(values: np.ndarray) -> float:
     """Team aggregate for rates and spreads: mean over robots, NaN-aware."""
-    return _nanmean(np.asarray(values, dtype=float))
+    return float(_nanmean_last(np.asarray(values, dtype=float)))
 
 
 @dataclass(frozen=True)
 class FeatureSpec:
     """One trust feature: how to compute it from a window (and the team reference of the window's
-    instants, computed once per hop), how to aggregate it over a team, its range."""
+    instants, computed once per hop), how to aggregate it over a team, its range.
+
+    ``of_windows``, if given, computes it for several windows at once: windows at the same instants
+    (one team reference, one ``t``) -> (R,), the same numbers as ``of_window`` row by row. The
+    registry's features have it, so a hop costs a few array operations, not R Python calls each.
+    """
 
     name: str
     unit: str
@@ -253,6 +272,7 @@ class FeatureSpec:
     team_aggregate: Callable[[np.ndarray], float]
     low: float  # feasible range: what the vehicles can be made to produce (active learning's box)
     high: float
+    of_windows: Callable[[Sequence[Window], TeamReference], np.ndarray] | None = None
 
 
 REGISTRY: dict[str, FeatureSpec] = {}
@@ -267,15 +287,27 @@ def register_feature(spec: FeatureSpec, *, replace: bool = False) -> None:
     REGISTRY[spec.name] = spec
 
 
+def _speeds(ws: Sequence[Window], ref: TeamReference) -> np.ndarray:
+    return avg_speed(np.stack([w.vel_ned for w in ws]))
+
+
+def _formation_errors(ws: Sequence[Window], ref: TeamReference) -> np.ndarray:
+    return formation_error(np.stack([w.pos_ned for w in ws]), ref.pos, ref.slots[[w.index for w in ws]])
+
+
+def _heading_variances(ws: Sequence[Window], ref: TeamReference) -> np.ndarray:
+    return heading_variance(np.stack([w.heading for w in ws]), ref.heading, ws[0].t)
+
+
+def _one(of_windows: Callable[[Sequence[Window], TeamReference], np.ndarray]) -> Callable[[Window, TeamReference], float]:
+    return lambda w, ref: float(of_windows([w], ref)[0])
+
+
 # The default feasible feature box: the fake SITL's behaviour parameters cover it.
-for _spec in (
-    FeatureSpec("avg_speed", "m/s", lambda w, ref: avg_speed(w.vel_ned), mean, 0.0, 12.0),
-    FeatureSpec("formation_error", "m",
-                lambda w, ref: formation_error(w.pos_ned, ref.pos, ref.slots[w.index]), rms, 0.0, 15.0),
-    FeatureSpec("heading_variance", "1", lambda w, ref: heading_variance(w.heading, ref.heading, w.t),
-                mean, 0.0, 1.0),
-):
-    register_feature(_spec)
+for _name, _unit, _of, _agg, _high in (("avg_speed", "m/s", _speeds, mean, 12.0),
+                                       ("formation_error", "m", _formation_errors, rms, 15.0),
+                                       ("heading_variance", "1", _heading_variances, mean, 1.0)):
+    register_feature(FeatureSpec(_name, _unit, _one(_of), _agg, 0.0, _high, of_windows=_of))
 
 DEFAULT_FEATURES: tuple[str, ...] = ("avg_speed", "formation_error", "heading_variance")
 
@@ -323,18 +355,21 @@ def to_box_unit(psi: np.ndarray, names: Sequence[str] = DEFAULT_FEATURES) -> np.
 def hop_features(windows: Sequence[Window], names: Sequence[str] = DEFAULT_FEATURES) -> np.ndarray:
     """The robots' windows of one hop -> ψ (R, F), rows in the order of ``windows``.
 
-    The team reference is computed once per shared team array (windows at the same instants share
-    ``team_pos_ned``, ``team_heading`` and ``slots_ned``), so a hop in lockstep costs O(R·T).
+    Windows at the same instants share ``team_pos_ned`` (and ``team_heading``, ``slots_ned``): the team
+    reference is computed once per such group, and each feature once per group (``of_windows``), so a
+    hop in lockstep costs O(R·T) in a few array operations.
     """
     fs = specs(names)
-    refs: dict[tuple[int, int, int], TeamReference] = {}  # by identity: the windows keep them alive
-    out = np.empty((len(windows), len(fs)))
+    groups: dict[tuple[int, int, int], list[int]] = {}  # by identity: the windows keep the arrays alive
     for i, w in enumerate(windows):
-        key = (id(w.team_pos_ned), id(w.team_heading), id(w.slots_ned))
-        ref = refs.get(key)
-        if ref is None:
-            ref = refs[key] = team_reference(w.team_pos_ned, w.slots_ned, w.team_heading, w.t)
-        out[i] = [f.of_window(w, ref) for f in fs]
+        groups.setdefault((id(w.team_pos_ned), id(w.team_heading), id(w.slots_ned)), []).append(i)
+    out = np.empty((len(windows), len(fs)))
+    for rows in groups.values():
+        ws = [windows[i] for i in rows]
+        w0 = ws[0]
+        ref = team_reference(w0.team_pos_ned, w0.slots_ned, w0.team_heading, w0.t)
+        for j, f in enumerate(fs):
+            out[rows, j] = f.of_windows(ws, ref) if f.of_windows else [f.of_window(w, ref) for w in ws]
     return out
 
 

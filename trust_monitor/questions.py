@@ -76,8 +76,8 @@ class QuestionPicker:
             return []
         flying = [r for r in records if r.state == "flying" and r.scored and r.sysid not in escalated]
         labelled = self._labelled()
-        candidates = [r for r in flying if self._unsure(r, labelled)
-                      and t - self._last_asked.get(r.sysid, -np.inf) >= c.robot_gap_s]
+        rested = [r for r in flying if t - self._last_asked.get(r.sysid, -np.inf) >= c.robot_gap_s]
+        candidates = [r for r, unsure in zip(rested, self._unsure(rested, labelled)) if unsure]
         if not candidates:
             return []
         psi = np.stack([r.psi for r in candidates])
@@ -111,10 +111,12 @@ class QuestionPicker:
     def _labelled(self) -> np.ndarray:
         return self.model.labelled_psi
 
-    def _unsure(self, r: TrustRecord, labelled: np.ndarray) -> bool:
+    def _unsure(self, records: list[TrustRecord], labelled: np.ndarray) -> np.ndarray:
+        """(N,) bool: the band straddles the boundary, or ψ lies far from anything rated (one model
+        call for the hop's robots)."""
         c = self.config
-        if r.lower < c.boundary < r.upper:
-            return True
-        if len(labelled) == 0:
-            return True
-        return bool(self.model.rated_distance(r.psi[None])[0] > c.far)
+        straddles = np.array([r.lower < c.boundary < r.upper for r in records], dtype=bool)
+        if len(labelled) == 0 or straddles.all():
+            return np.ones(len(records), dtype=bool)
+        far = self.model.rated_distance(np.stack([r.psi for r in records])) > c.far
+        return straddles | far
