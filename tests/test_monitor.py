@@ -24,11 +24,15 @@ CLI = [sys.executable, "-m", "trust_monitor.cli"]
 
 
 class Events:
-    def __init__(self) -> None:
+    def __init__(self, ingest=None) -> None:
+        self.ingest = ingest
         self.escalations, self.records, self.questions = [], [], []
+        self.hops = []  # (t, team time when the hop became known, its records)
 
     def on_trust(self, t, records) -> None:
         self.records += records
+        if self.ingest is not None:
+            self.hops.append((t, max(t, self.ingest.team_now_s), records))
 
     def on_escalation(self, e) -> None:
         self.escalations.append(e)
@@ -59,6 +63,7 @@ def flown():
     holder = {}
 
     def listeners(ingest):
+        got.ingest = ingest
         holder["hold"] = HoldAt(ingest, 3, 40.0)
         holder["monitor"] = TrustMonitor(model, ingest, [got])
         return [holder["hold"], holder["monitor"]]
@@ -97,6 +102,25 @@ def test_a_commanded_hold_is_scored_but_raises_no_low_trust_escalation(flown):
     held = [r for r in got.records if r.sysid == 3 and r.state == "commanded"]
     assert len(held) > 30 and any(r.upper < -0.25 for r in held)  # it falls behind: trust low, but held
     assert not [e for e in got.escalations if e["sysid"] == 3]
+
+
+def test_the_benchmarks_policy_re_run_on_the_records_opens_what_the_live_run_opened(flown):
+    """`bench escalation` compares dwells by re-running the pure policy on a flight's records: with
+    the default configuration that must give the live escalations, and a shorter dwell opens the same
+    low-trust ones no later."""
+    from trust_monitor.bench.escalation import FlightResult, policy_alarms
+    from trust_monitor.escalation import PolicyConfig
+
+    _, got, _ = flown
+    result = FlightResult(0, [], 0.0, 0.0, hops=got.hops)
+    live = [(e["sysid"], e["reason"], e["opened_t"]) for e in got.escalations if e["event"] == "open"]
+    again = policy_alarms(result, PolicyConfig())
+    assert [a[:2] for a in again] == [a[:2] for a in live] and len(live) >= 3
+    assert again == live
+    quick = {a[:2]: a[2] for a in policy_alarms(result, PolicyConfig(dwell_hops=1))}
+    for sysid, reason, t in again:
+        if reason == "low_trust":
+            assert quick[(sysid, reason)] <= t - 2.0  # two hops sooner
 
 
 @pytest.fixture(scope="module")

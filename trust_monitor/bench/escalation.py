@@ -38,13 +38,16 @@ import numpy as np
 from tqdm import tqdm
 
 from trust_monitor.default_model import load_model
+from trust_monitor.escalation import EscalationPolicy, PolicyConfig
 from trust_monitor.monitor import TrustMonitor
+from trust_monitor.scoring import TrustRecord
 from trust_monitor.sitl_flights import Flight, fault_onsets, fly
 
 TRUST_KINDS = ("drift", "erratic_heading", "speed_surge", "stall", "gps_glitch")
 RULE_OF = {**{k: "low_trust" for k in TRUST_KINDS}, "link_loss": "link_lost", "battery_sag": "battery_critical"}
 RECALL_WINDOW_S = 30.0
 SCHEDULE_PERIOD_S = 60.0  # the baseline: ask about every robot once a minute
+DWELLS = (1, 2, 3)  # dwells re-run on the same records (3, the default, checks the re-run against live)
 
 
 HELP = "recall, false alarms, latency and prompts on fault flights of the fake SITL, vs threshold alarms"
@@ -85,18 +88,20 @@ class FlightResult:
     faults: list[dict]  # truth fault_onset records, with t_team
     t_first: float  # team time of the first hop
     t_last: float
-    hops: list[tuple[float, list]] = field(default_factory=list)  # (t, [(sysid, state, trust, upper, features)])
+    # (t, the team time at which the hop became known, the hop's records)
+    hops: list[tuple[float, float, list[TrustRecord]]] = field(default_factory=list)
     escalations: list[dict] = field(default_factory=list)  # open events
     questions: int = 0
     kernel_drops: int | None = None  # datagrams the kernel dropped during the flight (a loaded machine)
 
 
 class _Collect:
-    def __init__(self, result: FlightResult):
+    def __init__(self, result: FlightResult, ingest):
         self.r = result
+        self.ingest = ingest
 
     def on_trust(self, t, records) -> None:
-        self.r.hops.append((t, [(x.sysid, x.state, x.trust, x.upper, x.features) for x in records]))
+        self.r.hops.append((t, max(t, self.ingest.team_now_s), records))
 
     def on_escalation(self, e) -> None:
         if e["event"] == "open":
@@ -108,7 +113,7 @@ class _Collect:
 
 def finish(result: FlightResult, truth: list[dict]) -> FlightResult:
     result.faults = fault_onsets(truth)
-    ts = [t for t, _ in result.hops]
+    ts = [t for t, _, _ in result.hops]
     result.t_first, result.t_last = (min(ts), max(ts)) if ts else (math.nan, math.nan)
     return result
 
@@ -118,7 +123,7 @@ def fly_all(seeds, seconds, speedup, model, label: str) -> list[FlightResult]:
     for seed in tqdm(list(seeds), desc=label, unit="flight", file=sys.stderr, mininterval=1.0):
         flight = bench_flight(seed, seconds, speedup)
         result = FlightResult(flight.seed, [], math.nan, math.nan)
-        run = fly(flight, lambda ingest: [TrustMonitor(model, ingest, [_Collect(result)])])
+        run = fly(flight, lambda ingest: [TrustMonitor(model, ingest, [_Collect(result, ingest)])])
         result.kernel_drops = run.kernel_drops
         out.append(finish(result, run.truth))
     return out
@@ -176,7 +181,7 @@ def score_alarms(result: FlightResult, alarms: list[tuple[int, str, float]],
             s.false += 1
             s.false_by_reason[reason] = s.false_by_reason.get(reason, 0) + 1
     span = result.t_last - result.t_first if math.isfinite(result.t_first) else 0.0
-    robots = {sysid for _, recs in result.hops for sysid, *_ in recs}
+    robots = {r.sysid for _, _, recs in result.hops for r in recs}
     for sysid in robots:
         first = min((f["t_team"] for f in onsets.get(sysid, [])), default=math.inf)
         s.healthy_hours += max(0.0, min(result.t_last, first) - result.t_first) / 3600.0
@@ -189,6 +194,14 @@ def monitor_alarms(result: FlightResult) -> list[tuple[int, str, float]]:
     return [(e["sysid"], e["reason"], e["opened_t"]) for e in result.escalations]
 
 
+def policy_alarms(result: FlightResult, config: PolicyConfig) -> list[tuple[int, str, float]]:
+    """The escalations another policy configuration opens on the flight's own trust records: the
+    policy is pure, so this is what the live run would have opened."""
+    policy = EscalationPolicy(config)
+    return [(e["sysid"], e["reason"], e["opened_t"]) for t, now, recs in result.hops
+            for e in policy.on_hop(t, recs, now) if e["event"] == "open"]
+
+
 def threshold_alarms(result: FlightResult, thresholds: tuple[float, float, float], dwell: int = 3
                      ) -> list[tuple[int, str, float]]:
     """Per-feature alarms: formation error > a, heading variance > b, or |speed - team median| > c,
@@ -198,8 +211,8 @@ def threshold_alarms(result: FlightResult, thresholds: tuple[float, float, float
     run: dict[int, int] = {}
     raised: dict[int, bool] = {}
     out = []
-    for t, recs in result.hops:
-        flying = [(s, f) for s, state, _, _, f in recs if state == "flying" and f]
+    for t, _, recs in result.hops:
+        flying = [(r.sysid, r.features) for r in recs if r.state == "flying" and r.features]
         if not flying:
             continue
         team_speed = float(np.median([f["avg_speed"] for _, f in flying]))
@@ -284,6 +297,11 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
     prompts_per_hour = m.prompts / m.hours if m.hours else math.nan
     lat = np.array(m.latencies)
     rng = np.random.default_rng(1)
+    dwells = {}
+    for d in DWELLS:
+        sd = total([score_alarms(f, policy_alarms(f, PolicyConfig(dwell_hops=d))) for f in test])
+        dwells[d] = {"recall": sd.recall, "false_per_hour": sd.false_per_hour,
+                     "latency_median_s": float(np.median(sd.latencies)) if sd.latencies else math.nan}
 
     def lat_ci(q: float) -> list[float]:
         if len(lat) < 2:
@@ -308,10 +326,15 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
         "prompts_per_hour": prompts_per_hour, "schedule_prompts_per_hour": schedule_per_hour,
         "prompt_reduction": 1.0 - prompts_per_hour / schedule_per_hour,
         "questions": sum(f.questions for f in test), "escalations": sum(len(f.escalations) for f in test),
+        "dwells": dwells,
         "trust_faults": {"monitor_recall": trust_m.recall, "monitor_false_per_hour": trust_m.false_per_hour,
                          "threshold": {"formation_error_m": thresholds[0], "heading_variance": thresholds[1],
                                        "speed_off_team_mps": thresholds[2]},
                          "threshold_recall": base.recall, "threshold_false_per_hour": base.false_per_hour,
+                         "threshold_latency_median_s": float(np.median(base.latencies)) if base.latencies
+                         else math.nan,
+                         "monitor_latency_median_s": float(np.median(trust_m.latencies)) if trust_m.latencies
+                         else math.nan,
                          "threshold_false_ci": boot_ci([(s.false, s.healthy_hours) for s in base_per]),
                          "monitor_false_ci": boot_ci([(s.false, s.healthy_hours) for s in trust_per])},
     }
@@ -348,7 +371,11 @@ def render(r: dict) -> str:
         "high speed-up loses some, and a robot silent for 3 s of team time is link_lost).",
         f"Threshold alarms tuned to: formation error > {t['threshold']['formation_error_m']} m, heading variance > "
         f"{t['threshold']['heading_variance']}, |speed − team median| > {t['threshold']['speed_off_team_mps']} m/s "
-        "(3-hop dwell).",
+        f"(3-hop dwell); their latency median {t['threshold_latency_median_s']:.1f} s vs the monitor's "
+        f"{t['monitor_latency_median_s']:.1f} s on the trust faults.",
+        "The policy re-run on the same trust records with other dwells (3 hops, the default, is the live run): " + "; ".join(
+            f"{d} hop{'s' if d > 1 else ''}: recall {v['recall']:.1%}, {v['false_per_hour']:.2f} false per "
+            f"healthy robot-hour, latency median {v['latency_median_s']:.1f} s" for d, v in r["dwells"].items()) + ".",
     ]
     return "\n".join(lines)
 
