@@ -126,8 +126,12 @@ class Scaling:
         std = psi.std(axis=0)
         return cls(psi.mean(axis=0), np.where(std > 1e-9, std, 1.0))
 
+    def scaled(self, psi: np.ndarray) -> np.ndarray:
+        """psi (N, F) -> (N, F) float32, the networks' input."""
+        return ((psi - self.center) / self.scale).astype(np.float32)
+
     def apply(self, psi: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor((psi - self.center) / self.scale, dtype=torch.float32)
+        return torch.as_tensor(self.scaled(psi))
 
 
 class EnsembleMLP(torch.nn.Module):
@@ -152,6 +156,15 @@ class EnsembleMLP(torch.nn.Module):
             h = torch.baddbmm(b, h, w)
             h = torch.tanh(h)  # hidden layers and the [-1, 1] output alike
         return h.squeeze(-1)
+
+    def evaluate(self, x: np.ndarray) -> np.ndarray:
+        """x (N, F) float32 -> (E, N): forward without autograd, in numpy on views of the parameters.
+        Scoring calls it once a hop on a few dozen rows, where torch's per-operation overhead was
+        most of the model's time (3x)."""
+        h = np.broadcast_to(x, (self.log_beta.shape[0], *x.shape))
+        for w, b in zip(self.weights, self.biases):
+            h = np.tanh(h @ w.detach().numpy() + b.detach().numpy())
+        return h[..., 0]
 
 
 @dataclass
@@ -350,17 +363,15 @@ class STLModel:
 
     def _forward(self, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """psi (N, F), checked -> (the prediction (N,), the band members' trust (B, N) or None)."""
-        x = self.scaling.apply(psi)
-        with torch.no_grad():
-            trust = self._net(x).numpy().astype(float).mean(axis=0)
-            extra = None if self._band_net is None else self._band_net(x).numpy().astype(float)
+        x = self.scaling.scaled(psi)
+        trust = self._net.evaluate(x).astype(float).mean(axis=0)
+        extra = None if self._band_net is None else self._band_net.evaluate(x).astype(float)
         return trust, extra
 
     def _members(self, psi, feature_names) -> np.ndarray:
         """(E, N) the trust of each member of the prediction."""
         self._require_fitted()
-        with torch.no_grad():
-            return self._net(self.scaling.apply(self._check_psi(psi, feature_names))).numpy().astype(float)
+        return self._net.evaluate(self.scaling.scaled(self._check_psi(psi, feature_names))).astype(float)
 
     def _require_fitted(self, *, band: bool = False) -> None:
         if self._net is None:
