@@ -350,3 +350,45 @@ def test_completion_of_commands_robots_and_questions():
     assert words("ra") == ["rate"] and "resolve" in words("re") and "mission" in words("mi")
     assert words("hold ") == ["uav1", "uav2", "uav12"] and words("rate uav1") == ["uav1", "uav12"]
     assert words("answer ") == ["7", "8"] and words("undo ") == []
+
+
+def test_live_retraining_uses_the_answers_of_the_models_feature_set_only(tmp_path, caplog):
+    """`live --retrain`: the store's answers about per-robot windows train the new model, which the
+    monitor scores with from then on; team-ψ answers in the same store are left out; a store with
+    windows of another feature set is refused and the monitor keeps its model."""
+    from bridge.ingest import Ingest, IngestConfig
+    from trust_monitor.default_model import load_model
+    from trust_monitor.feedback import Rating, WindowRef
+    from trust_monitor.monitor import TrustMonitor
+    from trust_monitor.operator.live_monitor import Retrainer
+
+    def ref(robot, formation, names=("avg_speed", "formation_error", "heading_variance")):
+        return WindowRef("live", robot, 100.0 + formation, 110.0 + formation,
+                         dict(zip(names, (5.0, formation, 0.02))))
+
+    def retrained(store_path):
+        monitor = TrustMonitor(load_model(), Ingest(IngestConfig()), [])
+        before = monitor.model
+        retrainer = Retrainer(monitor, store_path)
+        retrainer.request()
+        deadline = time.monotonic() + 60
+        while retrainer._busy.locked() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return before, monitor.model, retrainer.swaps
+
+    good = tmp_path / "good.sqlite"
+    with FeedbackStore(good) as store:
+        for f in (1.0, 2.0, 3.0):
+            store.append(Rating(ref(2, f), -1.0, "ana", "none"))
+        store.append(Rating(ref(0, 4.0), 1.0, "ana", "none"))  # about team ψ
+    before, after, swaps = retrained(good)
+    assert swaps == 1 and after is not before
+    assert len(after.labelled_psi) == len(before.labelled_psi) + 3
+
+    foreign = tmp_path / "foreign.sqlite"
+    with FeedbackStore(foreign) as store:
+        store.append(Rating(ref(2, 1.0, ("avg_speed", "formation_error", "climb_rate")), -1.0, "ana", "none"))
+    with caplog.at_level("WARNING"):
+        before, after, swaps = retrained(foreign)
+    assert swaps == 0 and after is before
+    assert "retraining failed" in caplog.text and "climb_rate" in caplog.text

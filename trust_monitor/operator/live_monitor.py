@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trust_monitor.features import feature_box, to_box_unit
+from trust_monitor.features import to_box_unit
 from trust_monitor.monitor import TrustMonitor
 from trust_monitor.operator.monitor import (Explanation, GuideOutcome, Neighbour, RobotStatus, ScoredWindow,
                                             Snapshot)
@@ -123,24 +123,27 @@ class Retrainer:
                 self.request()
 
     def _retrain_once(self) -> None:
-        from trust_monitor.feedback import FeedbackStore
         from trust_monitor.model import STLModel
+        from trust_monitor.pool import model_psi
+        from trust_monitor.training import read_labels
 
         base = self._base
-        with FeedbackStore(self.store_path) as store:  # its own connection, in this thread
-            psi, levels = store.training_levels(base.features)
-            p, q, prefer = store.training_preferences(base.features)
-        if len(psi) == 0 and len(p) == 0:
+        # the answers about windows of the model's own feature set (its own connection, in this
+        # thread); a store with windows of another set is refused, as `train` refuses it
+        labels = read_labels([self.store_path], base.feature_set)
+        ratings, prefs, names = labels.ratings, labels.preferences, base.features
+        if not ratings and not prefs:
             return
-        low, high = feature_box(base.features)  # answers carry features as measured; the model sees the box
         model = STLModel(base.method, seed=base.seed, feature_set=base.feature_set)
-        model.fit_levels(np.concatenate([base.labelled_psi, np.clip(psi, low, high)]),
-                         np.concatenate([base.labelled_levels, levels]))
-        if len(p):
-            model.fit_preferences(np.clip(p, low, high), np.clip(q, low, high), prefer)
+        model.fit_levels(np.concatenate([base.labelled_psi, model_psi([r.window for r in ratings], names)]),
+                         np.concatenate([base.labelled_levels, [r.level for r in ratings]]))
+        if prefs:
+            model.fit_preferences(model_psi([x.p for x in prefs], names), model_psi([x.q for x in prefs], names),
+                                  [x.prefer_p for x in prefs])
         with self.monitor.lock:
             self.monitor.set_model(model)
         self.swaps += 1
-        log.info("retrained on %d ratings and %d pairs of feedback: model %s", len(psi), len(p), model.version)
+        log.info("retrained on %d ratings and %d pairs of feedback (%d about the other unit left out): model %s",
+                 len(ratings), len(prefs), labels.other_unit, model.version)
         if self.on_swap is not None:
             self.on_swap(model.version)
