@@ -46,9 +46,10 @@ heading (``heading_variance``).
 The scorer treats a row with a non-finite value as ``no_data``.
 
 Cost: :func:`hop_features` computes the team reference once per shared team array (the windows of one
-hop in lockstep share ``team_pos_ned``), so a hop of R robots with T samples costs O(R·T) (the median
-adds a log R; robots sampled at their own instants have a team array, and a reference, each: O(R²·T)).
-:func:`window_features` gives the same numbers for one window.
+hop in lockstep share ``team_pos_ned``), and each feature once for all the windows that share it (the
+pure functions below take leading dimensions), so a hop of R robots with T samples costs O(R·T) in a
+few dozen array operations (the median adds a log R; robots sampled at their own instants have a team
+array, and a reference, each: O(R²·T)). :func:`window_features` gives the same numbers for one window.
 
 The team-level ψ (the paper's unit, ``TEAM_SET``: one task trajectory of the whole team) aggregates each
 feature over the robots' windows at one time with the feature's own aggregate (mean, or RMS for a
