@@ -89,6 +89,7 @@ def test_the_rrd_has_the_entities_and_the_trust_rows_of_the_mcap_records(session
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # SIGKILL: the .rrd has no footer, by design
 def test_a_killed_live_loses_no_acknowledged_feedback_and_leaves_readable_files(tmp_path, sig):
     out, store = tmp_path / "run.mcap", tmp_path / "feedback.sqlite"
     proc = subprocess.Popen([*LIVE, "--out", str(out), "--feedback", str(store)], stdin=subprocess.PIPE,
