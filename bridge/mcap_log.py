@@ -18,6 +18,7 @@ import struct
 import threading
 import time
 import zlib
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import datetime
@@ -133,6 +134,7 @@ class Recorder:
         self._writer = Writer(self._file, chunk_size=config.chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="uav-trust-monitor bridge")
         self._lock = threading.Lock()
+        self._queue: deque[tuple[int, int, bytes]] = deque()  # messages not yet handed to the writer
         self._raw_channels: dict[tuple[bool, str, str], int] = {}  # (tx, link, encoding) -> channel id
         self._topics: dict[str, int] = {}  # JSON/protobuf topic -> channel id
         self._seq: dict[int, int] = {}  # channel id -> messages written (the next sequence number)
@@ -156,13 +158,15 @@ class Recorder:
         """Record a chunk's bytes as they crossed the link (/mavlink/rx, or /mavlink/tx if sent)."""
         encoding = "mavlink" if chunk.data[:1] == b"\xfe" else "mavlink2"
         key = (chunk.tx, chunk.link, encoding)
-        with self._lock:
-            cid = self._raw_channels.get(key)
-            if cid is None:
-                cid = self._raw_channels[key] = self._channel(
-                    TX_TOPIC if chunk.tx else RX_TOPIC, encoding, 0,
-                    {"link": chunk.link, "direction": "tx" if chunk.tx else "rx"})
-            self._add(cid, chunk.recv_ns, chunk.data)
+        cid = self._raw_channels.get(key)
+        if cid is None:
+            with self._lock:
+                cid = self._raw_channels.get(key)
+                if cid is None:
+                    cid = self._raw_channels[key] = self._channel(
+                        TX_TOPIC if chunk.tx else RX_TOPIC, encoding, 0,
+                        {"link": chunk.link, "direction": "tx" if chunk.tx else "rx"})
+        self._add(cid, chunk.recv_ns, chunk.data)
 
     def add_topic(self, topic: str, schema: dict, schema_name: str | None = None) -> None:
         """Declare a JSON topic with its jsonschema (optional: `write` infers one from the first
@@ -174,9 +178,11 @@ class Recorder:
         """Write one JSON message (a dict, or anything json serialisable) on `topic`."""
         t = self.clock() if log_time_ns is None else log_time_ns
         data = json_bytes(obj)
-        with self._lock:
-            cid = self._topics.get(topic) or self._json_channel(topic, schema_from_sample(json.loads(data)), None)
-            self._add(cid, t, data)
+        cid = self._topics.get(topic)
+        if cid is None:
+            with self._lock:
+                cid = self._json_channel(topic, schema_from_sample(json.loads(data)), None)
+        self._add(cid, t, data)
 
     def on_state(self, sysid: int, state: Any) -> None:
         """Ingest listener: a robot's state changed; written at most `state_hz` per robot."""
@@ -192,15 +198,18 @@ class Recorder:
         fix = _location_fix(sysid, state, now)
         if fix is not None:
             topic = location_topic(sysid)
-            with self._lock:
-                cid = self._topics.get(topic)
-                if cid is None:
-                    cid = self._topics[topic] = self._channel(topic, "protobuf", self._location_schema)
-                self._add(cid, now, fix)
+            cid = self._topics.get(topic)
+            if cid is None:
+                with self._lock:
+                    cid = self._topics.get(topic)
+                    if cid is None:
+                        cid = self._topics[topic] = self._channel(topic, "protobuf", self._location_schema)
+            self._add(cid, now, fix)
 
     def flush(self) -> None:
         """Close the open chunk and hand everything to the OS (survives a SIGKILL from here on)."""
         with self._lock:
+            self._drain()
             if self._dirty and not self._closed and self.error is None:
                 try:
                     self._writer.flush()
@@ -213,6 +222,7 @@ class Recorder:
     def message_counts(self) -> dict[str, int]:
         """Messages written so far, per topic."""
         with self._lock:
+            self._drain()
             counts: dict[str, int] = {}
             for cid, n in self._seq.items():
                 counts[self._topic_of[cid]] = counts.get(self._topic_of[cid], 0) + n
@@ -226,6 +236,7 @@ class Recorder:
         with self._lock:
             if self._closed:
                 return
+            self._drain()
             self._closed = True
             try:
                 if self.error is None:
@@ -240,9 +251,27 @@ class Recorder:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # ---- internals (call with the lock held)
+    # ---- internals
 
     def _add(self, cid: int, log_time: int, data: bytes) -> None:
+        """Queue a message, and write the queue if the lock is free. The writer never waits for the
+        lock: while the flush thread holds it (compressing a chunk), messages wait in the queue, and
+        the next write or flush takes them, in order; the ingest thread is not stalled."""
+        self._queue.append((cid, log_time, data))
+        if self._lock.acquire(blocking=False):
+            try:
+                self._drain()
+            finally:
+                self._lock.release()
+
+    # (call the rest with the lock held)
+
+    def _drain(self) -> None:
+        queue = self._queue
+        while queue:
+            self._write(*queue.popleft())
+
+    def _write(self, cid: int, log_time: int, data: bytes) -> None:
         if self._closed:
             return
         if self.error is not None:

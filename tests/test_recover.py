@@ -16,22 +16,26 @@ from bridge.mcap_log import LogFormatError, McapRawReader, Recorder, recover
 
 RERUN = Path(sys.executable).parent / "rerun"
 
-# Writes numbered raw messages until killed. After each write it looks at the recorder's flush count;
-# when that moved, the flush thread took the lock after the previous look, so every message written
-# before that look is on disk: it prints "durable N" for them.
+# Writes numbered raw messages until killed, and prints "durable N" when messages 0..N-1 are on disk.
+# A write never waits for the flush thread (it queues while a flush compresses), so one flush counted
+# after a write proves nothing; but the flush thread runs one flush at a time, so when the count has
+# gone up by two since a look, the second of those flushes took the lock after that look, and had
+# every message written before it.
 KILLED_WRITER = """
 import sys, time
+from collections import deque
 from bridge.frames import RawChunk
 from bridge.mcap_log import Recorder, RecorderConfig
 rec = Recorder(sys.argv[1], RecorderConfig(flush_s=0.2))
-written = seen = before = 0
+written, marks = 0, deque()  # marks: (flush count at a look, messages written before it)
 while True:
     rec.write_raw(RawChunk("udpin:127.0.0.1:14540", time.time_ns(), written.to_bytes(4, "little") * 8))
     written += 1
-    if rec.flushes != seen:
-        seen = rec.flushes
-        print("durable", before, flush=True)
-    before = written
+    n = rec.flushes
+    if not marks or marks[-1][0] != n:
+        marks.append((n, written))
+    while marks[0][0] + 2 <= n:
+        print("durable", marks.popleft()[1], flush=True)
     time.sleep(0.0005)
 """
 
