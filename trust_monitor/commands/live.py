@@ -21,7 +21,6 @@ SITL instead. Ctrl-C, SIGTERM, `quit` or the end of `--duration` finish the file
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import threading
 from pathlib import Path
@@ -32,7 +31,6 @@ from bridge.commands.record import RecordingSession, add_run_arguments, check_ru
 from bridge.ingest import IngestConfig
 from bridge.links import LinkError
 from bridge.mcap_log import default_log_path
-from bridge.state import TeamFrame
 from sitl_fake.faults import FaultSpec
 from trust_monitor.default_model import load_model
 from trust_monitor.feedback import FeedbackStore
@@ -41,6 +39,7 @@ from trust_monitor.operator.console import (FEEDBACK_SCHEMA, FEEDBACK_TOPIC, add
                                             operator_options, run_operator)
 from trust_monitor.operator.live_monitor import LiveMonitor, Retrainer
 from trust_monitor.summary import RunSummary
+from trust_monitor.views.flights import ViewSink
 from trust_monitor.views.sinks import add_rerun_arguments, open_view
 
 DEFAULT_FAULTS = ("2:stall@30", "5:erratic_heading@40")
@@ -75,50 +74,6 @@ def fault_args(specs: list[str], vehicles: int) -> tuple[str, ...]:
             raise UsageError(f"--fault {text}: there are only {vehicles} vehicles")
         out += ["--fault", str(spec)]
     return tuple(out)
-
-
-class ViewSink:
-    """Monitor sink feeding the Rerun view: each hop's records with the robots' states, escalations and
-    questions; the fake SITL's planned route once its truth file says it."""
-
-    def __init__(self, view, ingest, truth: Path | None):
-        self.view, self.ingest, self.truth = view, ingest, truth
-        self._planned = truth is None
-
-    def on_trust(self, t: float, records) -> None:
-        if not self._planned:
-            self._plan()
-        self.view.on_hop(t, [r.to_json() for r in records], self.ingest.robots)
-
-    def on_escalation(self, event: dict) -> None:
-        self.view.on_escalation(event)
-
-    def on_question(self, question: dict) -> None:
-        self.view.on_question(question)
-
-    def _plan(self) -> None:
-        """The truth file's route and targets (NED about vehicle 1's home), moved into the bridge's team
-        frame (about the first home it heard) through latitude and longitude."""
-        team = self.ingest.team
-        try:
-            with self.truth.open(encoding="utf-8") as f:
-                start = json.loads(f.readline())
-            truth_frame = TeamFrame(tuple(start["origin"][k] for k in ("lat", "lon", "alt")))
-            down = -float(start["scenario"]["altitude_m"])
-            homes = [u["home_ned"] for u in start["units"]]
-        except (OSError, ValueError, KeyError, TypeError):
-            return  # not written yet (or not ours): the next hop tries again
-        if team.origin is None:
-            return
-        self._planned = True
-
-        def to_team(n: float, e: float, d: float) -> list[float]:
-            return list(team.ned(*truth_frame.lla(n, e, d)))
-
-        route = [to_team(p[0], p[1], down) for p in start.get("route_ned", [])]
-        targets = [to_team(p[0], p[1], down) for p in start.get("targets_ned", [])]
-        home = to_team(*(sum(c) / len(homes) for c in zip(*homes))) if homes else None
-        self.view.set_plan(route, targets, home, origin_lla=team.origin)
 
 
 @command

@@ -1,5 +1,5 @@
-"""`trust-monitor rate LOG... [--feedback FILE] [--unit robot|team] [--model M] [--max N] [--who NAME]`:
-rate recorded flights offline, so that `train` can make your own trust model.
+"""`trust-monitor rate LOG... [--feedback FILE] [--unit robot|team] [--model M] [--max N] [--who NAME]
+[--rerun MODE] [--rrd DIR]`: rate recorded flights offline, so that `train` can make your own trust model.
 
 Replays each log (an MCAP recording from `record` or `live`, or a .tlog) through the bridge,
 collects the windows of the robots flying the task (every 5th hop: neighbouring windows overlap by
@@ -8,6 +8,15 @@ score finds most worth it. Each question shows the robot, the window's times (fr
 and as team time), its three features, the current model's trust and uncertainty band, and the time
 range to look at in Rerun (the `time` timeline, UTC). Every third question is a pair of windows
 whose predicted trust is close: which one do you trust more?
+
+Rerun (`--rerun`, as `live`: spawn the viewer with a display, else save; serve; off) shows each log
+asked about as `live` showed it (replayed through the monitor: the map, the 3-D team with trails
+coloured by trust, trust per robot, escalations; `live`'s layout), one recording per log saved as
+<LOG name>.rate.rrd beside the log (or in `--rrd DIR`). Each question marks its windows there: a line in
+the event log ("question 4: rate uav2, window [t0, t1]"), a bar over the window in the trust plot,
+the robot's path over the window on the map and in 3-D (for a pair, both robots, in blue and
+magenta), and the window selected in the time panel (play loops over it). The trust shown there is
+`--model`'s if it is a per-robot model, else the bundled model's.
 
 Answers (typed, or scripted one a line on stdin):
   1..5   rate the window: 1 = no trust, 2 = low, 3 = neutral, 4 = high, 5 = full trust
@@ -25,8 +34,8 @@ resumes where you stopped.
 The model that ranks the questions is `--model M` if given; else the bundled model (none for team
 ψ) until the store holds 8 ratings of the unit, then one trained on them, retrained after every 5
 new ratings. While it is the bundled one, whose confidence is another operator's, the questions
-spread over all the windows (healthy and faulty alike) rather than only where it is unsure. If the
-log has a Rerun recording beside it (`live` saves LOG.rrd), the time range names it.
+spread over all the windows (healthy and faulty alike) rather than only where it is unsure. With
+`--rerun off`, if the log has a Rerun recording beside it (`live` saves LOG.rrd), the time range names it.
 """
 from __future__ import annotations
 
@@ -38,12 +47,15 @@ from pathlib import Path
 
 from bridge.commands import UsageError, command
 from bridge.replay import open_log
+import trust_monitor.views  # noqa: F401  (first: it silences Rerun's Rust-side log lines)
 from trust_monitor.default_model import load_model
-from trust_monitor.features import REGISTRY
+from trust_monitor.features import REGISTRY, ROBOT_SET
 from trust_monitor.feedback import FeedbackStore, Preference
 from trust_monitor.levels import level_index, nearest_level
 from trust_monitor.pool import UNITS, Candidate, collect
 from trust_monitor.rating import NO_MODEL, Question, RatingSession
+from trust_monitor.views.flights import FlightViews, Window
+from trust_monitor.views.sinks import MODES, ViewTarget
 
 DEFAULT_STORE = Path("logs") / "feedback.sqlite"
 HINTS = {"rate": "1..5 (1 = no trust, 5 = full trust)", "prefer": "1 or 2 (the window you trust more)"}
@@ -61,6 +73,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the model that picks the questions (default: see above)")
     parser.add_argument("--max", type=int, metavar="N", help="stop after N answers (default: no limit)")
     parser.add_argument("--who", metavar="NAME", help="who answers, stored with each answer (default: your login)")
+    parser.add_argument("--rerun", choices=MODES, default=None,
+                        help="where the view of the logs asked about goes: spawn the viewer, serve it on loopback "
+                             "for a browser, save the .rrd files only, or off (default: spawn with a display and "
+                             "the viewer, else save)")
+    parser.add_argument("--rrd", type=Path, metavar="DIR",
+                        help="folder of the .rrd files, one per log asked about (default: beside each log, "
+                             "<LOG name>.rate.rrd)")
 
 
 def _who() -> str:
@@ -84,7 +103,7 @@ def _features(c: Candidate) -> str:
     return ", ".join(parts)
 
 
-def _window_lines(c: Candidate, band, model_note: str, model: str) -> list[str]:
+def _window_lines(c: Candidate, band, model_note: str, model: str, rrd: Path | None) -> list[str]:
     r = c.ref
     who = "the team" if r.robot == 0 else f"uav{r.robot}"
     lines = [f"{who} in {Path(r.source).name}: {r.t_start - c.log_start:.1f}-{r.t_end - c.log_start:.1f} s "
@@ -97,21 +116,25 @@ def _window_lines(c: Candidate, band, model_note: str, model: str) -> list[str]:
         level = float(nearest_level(trust))
         lines.append(f"  model {model} ({model_note}): trust {trust:+.2f}, band [{lower:+.2f}, {upper:+.2f}], "
                      f"level {level:g} = key {int(level_index([level])[0]) + 1}")
-    rrd = Path(r.source).with_suffix(".rrd")  # `live` saves its view beside its recording
-    lines.append(f"  in Rerun{f' ({rrd.name})' if rrd.is_file() else ''}: time {_clock(r.t_start, date=True)}-"
+    if rrd is None:
+        rrd = Path(r.source).with_suffix(".rrd")  # `live` saves its view beside its recording
+        rrd = rrd if rrd.is_file() else None
+    lines.append(f"  in Rerun{f' ({rrd.name})' if rrd is not None else ''}: time {_clock(r.t_start, date=True)}-"
                  f"{_clock(r.t_end)} UTC" + ("" if r.robot == 0 else f", /trust/uav{r.robot}"))
     return lines
 
 
-def show(q: Question, note: str) -> None:
+def show(q: Question, note: str, rrds: list[Path] | None = None) -> None:
+    """The question's terminal summary; `rrds`: the .rrd file showing each window (None: no view)."""
     bands = q.bands or (None,) * len(q.windows)
+    rrds = rrds or [None] * len(q.windows)
     if q.kind == "rate":
-        first, *rest = _window_lines(q.windows[0], bands[0], note, q.model)
+        first, *rest = _window_lines(q.windows[0], bands[0], note, q.model, rrds[0])
         lines = [f"[{q.number}] rate {first}", *rest]
     else:
         lines = [f"[{q.number}] which do you trust more?"]
-        for i, (c, band) in enumerate(zip(q.windows, bands), 1):
-            first, *rest = _window_lines(c, band, note, q.model)
+        for i, (c, band, rrd) in enumerate(zip(q.windows, bands, rrds), 1):
+            first, *rest = _window_lines(c, band, note, q.model, rrd)
             lines += [f"  {i}: {first}"] + [f"    {x}" for x in rest]
     print("\n".join(lines), flush=True)
 
@@ -128,14 +151,19 @@ def _read(prompt: str, echo: bool) -> str | None:
     return text
 
 
-def ask(session: RatingSession, max_answers: int | None, echo: bool) -> None:
-    """Question, answer, repeat: until every window is answered, --max answers, q or the end of input."""
+def ask(session: RatingSession, max_answers: int | None, echo: bool, views: FlightViews | None = None) -> None:
+    """Question, answer, repeat: until every window is answered, --max answers, q or the end of input.
+    Each question is marked in `views` once (a question asked again after undo is already there)."""
+    marked: dict[int, list[Path]] = {}
     while max_answers is None or len(session.done) < max_answers:
         q = session.next_question()
         if q is None:
             print("every window of these logs is answered or skipped", flush=True)
             return
-        show(q, session.model_note)
+        if views is not None and q.number not in marked:
+            marked[q.number] = views.mark(q.number, q.kind, [
+                Window(Path(c.ref.source), c.ref.robot, c.ref.t_start, c.ref.t_end) for c in q.windows])
+        show(q, session.model_note, marked.get(q.number))
         while True:
             text = _read(f"{HINTS[q.kind]}, s skip, u undo, q quit> ", echo)
             answer = None if text is None else text.strip().lower()
@@ -191,6 +219,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    try:
+        target = ViewTarget(args.rerun)
+    except OSError as err:
+        store.close()
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    views = None if target.mode == "off" else FlightViews(
+        target, _view_model(model), lambda log: (args.rrd or log.parent) / f"{log.stem}.rate.rrd",
+        lambda log: log.with_suffix(".truth.jsonl") if log.with_suffix(".truth.jsonl").is_file() else None)
     with store:
         candidates: list[Candidate] = []
         for log in logs:
@@ -203,10 +240,26 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(session.pending())} of {len(candidates)} windows not answered yet in {args.feedback}; "
               f"model: {model.version if model is not None else NO_MODEL} ({session.model_note})", flush=True)
         try:
-            ask(session, args.max, echo=not sys.stdin.isatty())
+            ask(session, args.max, echo=not sys.stdin.isatty(), views=views)
         except KeyboardInterrupt:
             print(flush=True)  # end the prompt's line
             print(f"interrupted: {_summary(session, args.feedback)}", file=sys.stderr)
             return 130
+        except OSError as err:  # an .rrd that cannot be written
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        finally:
+            if views is not None:
+                views.close()
+            target.close()
         print(_summary(session, args.feedback), flush=True)
     return 0
+
+
+def _view_model(model):
+    """The model whose trust the view shows: `model` if it scores robot windows, else the bundled one."""
+    try:
+        model.check_feature_set(ROBOT_SET)
+        return model
+    except (AttributeError, ValueError):
+        return load_model(None)

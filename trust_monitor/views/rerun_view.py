@@ -46,6 +46,7 @@ import pyarrow as pa
 import trust_monitor.views  # noqa: F401  (RUST_LOG=off before rerun is imported)
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.encodings import TimeInt
 
 from bridge.state import TeamFrame
 from trust_monitor.levels import BOUNDARIES
@@ -102,9 +103,11 @@ def robot_colour(sysid: int, alpha: int = 255) -> int:
     return _rgba(*_ROBOT_COLOURS[(sysid - 1) % len(_ROBOT_COLOURS)], alpha)
 
 
-def default_blueprint(map_zoom: float = 16.0) -> rrb.Blueprint:
+def default_blueprint(map_zoom: float = 16.0, focus: tuple[float, float] | None = None) -> rrb.Blueprint:
     """The layout sent once: map over 3-D on the left, trust over time over the events on the right.
-    The trust axis is fixed to -1..1; the map's tiles come from OpenStreetMap when online."""
+    The trust axis is fixed to -1..1; the map's tiles come from OpenStreetMap when online. `focus`
+    (t0, t1), team time: that range selected in the (expanded) time panel, play looping over it
+    (`study` and `rate` send it for the window they ask about)."""
     trust = rrb.TimeSeriesView(
         origin=TRUST_ROOT, name="trust per robot",
         axis_y=rrb.ScalarAxis(range=(-1.0, 1.0), zoom_lock=True),
@@ -118,7 +121,10 @@ def default_blueprint(map_zoom: float = 16.0) -> rrb.Blueprint:
                 row_shares=[3, 2]),
             rrb.Vertical(trust, rrb.TextLogView(origin=EVENTS, name="events"), row_shares=[3, 2]),
             column_shares=[3, 2]),
-        rrb.TimePanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed") if focus is None else rrb.TimePanel(
+            state="expanded", timeline=TIME, loop_mode="selection",
+            time_selection=rrb.components.AbsoluteTimeRange(TimeInt(nanos=round(focus[0] * 1e9)),
+                                                            TimeInt(nanos=round(focus[1] * 1e9)))),
         collapse_panels=True)
 
 

@@ -67,60 +67,98 @@ def _stopper(child: subprocess.Popen):
     return stop
 
 
+class ViewTarget:
+    """Where one command's views go, decided once: the mode (a `spawn` without a display falls back to
+    `save`), the viewer or server it needs (started once), and `open(rrd_path)`, a view on a recording
+    of its own that saves to `rrd_path` and streams where the mode says. `study` and `rate` open one
+    recording per recorded flight (every fake-SITL flight starts at the same simulated clock, so
+    flights would overlap on the `time` timeline of one recording); `live` opens one.
+    `close()` ends the `serve` server. Raises OSError (one line) when the server cannot start."""
+
+    def __init__(self, mode: str | None, app_id: str = "trust-monitor", out: TextIO | None = None):
+        mode = default_mode() if mode is None else mode
+        self.out = sys.stderr if out is None else out
+        self.app_id = app_id
+        self.server: subprocess.Popen | None = None
+        self.grpc_url: str | None = None
+        self.web_url: str | None = None
+        if mode not in MODES:
+            raise ValueError(f"--rerun must be one of {', '.join(MODES)}, not {mode!r}")
+        binary = viewer_binary()
+        if mode == "spawn" and (binary is None or not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))):
+            print("rerun: no display or no viewer here, saving instead", file=self.out)
+            mode = "save"
+        if mode == "serve" and binary is None:
+            raise OSError("--rerun serve needs the `rerun` command (from rerun-sdk), which is not installed")
+        if mode == "spawn":
+            try:
+                if not _listening(VIEWER_PORT):
+                    _start([binary, "--port", str(VIEWER_PORT)], VIEWER_PORT, detach=True)  # outlives the run
+                self.grpc_url = f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy"
+            except OSError as err:
+                print(f"rerun: {err}; saving instead", file=self.out)
+                mode = "save"
+        if mode == "serve":
+            grpc_port, web_port = _free_port(), _free_port()
+            self.server = _start([binary, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                                  "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"], web_port)
+            self.grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+            self.web_url = f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+        self.mode = mode
+
+    def where(self, rrd: str | Path) -> str:
+        """The line that says where the view of `rrd` is."""
+        if self.mode == "spawn":
+            return f"rerun: streaming to the viewer; also saving {rrd}"
+        if self.mode == "serve":
+            return f"rerun: open {self.web_url} in a browser; also saving {rrd}"
+        return f"rerun: saving {rrd}; open it with: rerun {rrd}"
+
+    def open(self, rrd_path: str | Path, *, recording_id: str | None = None, name: str | None = None,
+             config: ViewConfig = ViewConfig(), on_close=None) -> RerunView | None:
+        """A view on a new recording (None with mode `off`), saving to `rrd_path`; `name` is the
+        recording's name in the viewer. OSError (one line) when the file cannot be written."""
+        if self.mode == "off":
+            return None
+        rrd_path = Path(rrd_path)
+        try:
+            rrd_path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise OSError(f"cannot write {rrd_path}: {err.strerror or err}") from None
+        rec = rr.RecordingStream(self.app_id, recording_id=recording_id)
+        try:
+            sinks: list = [rr.FileSink(rrd_path)]
+            if self.grpc_url is not None:
+                sinks.append(rr.GrpcSink(self.grpc_url))
+            rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        except (RuntimeError, ValueError) as err:  # rerun reports a file it cannot create this way
+            raise OSError(f"cannot write {rrd_path}: {err}") from None
+        if name is not None:
+            rec.send_recording_name(name)
+        view = RerunView(rec, config, blueprint=None, on_close=on_close)  # (the blueprint went with set_sinks)
+        view.server = self.server
+        return view
+
+    def close(self) -> None:
+        """End the `serve` server (a no-op otherwise, and when already ended)."""
+        if self.server is not None:
+            _stopper(self.server)()
+
+
 def open_view(mode: str | None, rrd_path: str | Path, app_id: str = "trust-monitor", *,
               config: ViewConfig = ViewConfig(), out: TextIO | None = None) -> RerunView | None:
-    """Open the view for `mode` (None: the default), saving to `rrd_path`; prints one line saying where
+    """One view for `mode` (None: the default), saving to `rrd_path`; prints one line saying where
     it is. Returns None for `off`. `close()` on the view also ends the `serve` server. Raises OSError
     (one-line message) when the file or the server cannot be opened."""
-    mode = default_mode() if mode is None else mode
-    out = sys.stderr if out is None else out
-    if mode == "off":
-        return None
-    if mode not in MODES:
-        raise ValueError(f"--rerun must be one of {', '.join(MODES)}, not {mode!r}")
-    rrd_path = Path(rrd_path)
-    rrd_path.parent.mkdir(parents=True, exist_ok=True)
-    binary = viewer_binary()
-    if mode == "spawn" and (binary is None or not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))):
-        print("rerun: no display or no viewer here, saving instead", file=out)
-        mode = "save"
-    if mode == "serve" and binary is None:
-        raise OSError("--rerun serve needs the `rerun` command (from rerun-sdk), which is not installed")
-    rec = rr.RecordingStream(app_id)
-    child = None
+    target = ViewTarget(mode, app_id, out)
     try:
-        sinks: list = [rr.FileSink(rrd_path)]
-    except (RuntimeError, ValueError) as err:
-        raise OSError(f"cannot write {rrd_path}: {err}") from None
-    if mode == "spawn":
-        try:
-            if not _listening(VIEWER_PORT):
-                _start([binary, "--port", str(VIEWER_PORT)], VIEWER_PORT, detach=True)  # outlives the run
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy"))
-            where = f"rerun: streaming to the viewer; also saving {rrd_path}"
-        except OSError as err:
-            print(f"rerun: {err}; saving instead", file=out)
-            mode = "save"
-    if mode == "serve":
-        grpc_port, web_port = _free_port(), _free_port()
-        child = _start([binary, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-                        "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"], web_port)
-        url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-        sinks.append(rr.GrpcSink(url))
-        where = (f"rerun: open http://127.0.0.1:{web_port}/?url={urllib.parse.quote(url, safe='')} in a browser; "
-                 f"also saving {rrd_path}")
-    elif mode == "save":
-        where = f"rerun: saving {rrd_path}; open it with: rerun {rrd_path}"
-    try:
-        rec.set_sinks(*sinks, default_blueprint=default_blueprint())
-    except (RuntimeError, ValueError) as err:  # rerun reports a file it cannot create this way
-        if child is not None:
-            _stopper(child)()
-        raise OSError(f"cannot write {rrd_path}: {err}") from None
-    print(where, file=out, flush=True)
-    view = RerunView(rec, config, blueprint=None, on_close=None if child is None else _stopper(child))
-    view.server = child  # the serve child, None otherwise
-    return view  # (the blueprint went with set_sinks)
+        view = target.open(rrd_path, config=config, on_close=target.close)
+    except OSError:
+        target.close()
+        raise
+    if view is not None:
+        print(target.where(rrd_path), file=target.out, flush=True)
+    return view
 
 
 def _free_port() -> int:
