@@ -16,13 +16,15 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from trust_monitor.cli import main
 from trust_monitor.default_model import random_behaviour
-from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET
+from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET, TEAM_SET
 from trust_monitor.feedback import FeedbackStore
 from trust_monitor.model import STLModel
 from trust_monitor.operators import reference_operator
 from trust_monitor.teaching.answerers import Question, Quit, Shown, TerminalAnswerer
 from trust_monitor.teaching.calibration import Curve, isotonic
+from trust_monitor.pool import collect
 from trust_monitor.teaching.flights import fly_study
+from rrd_marks import Rrd, assert_flight_shown, assert_marked
 
 BUDGET = 30  # --quick
 # Proposed targets, once flown, land within this of the target (README: "study" section; measured
@@ -58,8 +60,20 @@ def study(out: Path, operator: str, *extra: str) -> int:
 
 @pytest.fixture(scope="module")
 def sim_study(tmp_path_factory) -> Path:
+    """The quick study with its Rerun view saved (one .rrd per flight)."""
     out = tmp_path_factory.mktemp("study") / "sim"
-    assert study(out, "sim") == 0
+    assert study(out, "sim", "--rerun", "save") == 0
+    return out
+
+
+TEAM_BUDGET = 10  # 3 held out, 2 pairs, 3 random and 2 active trajectories: too few rounds for the stopping rule
+
+
+@pytest.fixture(scope="module")
+def team_study(tmp_path_factory) -> Path:
+    """The paper's protocol: one flight, one rating, per team trajectory; its view saved too."""
+    out = tmp_path_factory.mktemp("study") / "team"
+    assert study(out, "sim", "--unit", "team", "--budget", str(TEAM_BUDGET), "--rerun", "save") == 0
     return out
 
 
@@ -109,9 +123,11 @@ def beats_untrained(out: Path, psi: np.ndarray, truth: np.ndarray) -> None:
     assert error < 0.8 * constant_error, (error, constant_error)
 
 
-def test_sim_study_flies_through_mavlink_and_mcap_and_spends_its_budget(sim_study):
-    flights = sorted((sim_study / "flights").glob("flight-*.mcap"))
-    assert len(flights) >= 3
+def assert_flown_through_mavlink(out: Path, at_least: int) -> list[Path]:
+    """The study's flights: MCAP files with the raw MAVLink both ways, every behaviour parameter of every
+    vehicle asked (PARAM_SET) and echoed (PARAM_VALUE), and the parameters topic. Returns the files."""
+    flights = sorted((out / "flights").glob("flight-*.mcap"))
+    assert len(flights) >= at_least
     for path in flights:
         with open(path, "rb") as f:
             reader = make_reader(f)
@@ -130,6 +146,11 @@ def test_sim_study_flies_through_mavlink_and_mcap_and_spends_its_budget(sim_stud
             assert wanted <= sets and wanted <= echoes, path  # every parameter asked and echoed
             (params,) = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/study/params"])]
             assert set(params["echoed"]) == {str(s) for s in range(1, 7)}
+    return flights
+
+
+def test_sim_study_flies_through_mavlink_and_mcap_and_spends_its_budget(sim_study):
+    assert_flown_through_mavlink(sim_study, 3)
     asked = questions(sim_study)
     assert len(asked) == BUDGET
     assert Counter(q["role"] for q in asked)["held_out"] >= 3
@@ -146,6 +167,74 @@ def test_sim_study_flies_through_mavlink_and_mcap_and_spends_its_budget(sim_stud
     for heading in ("Accuracy on the held-out answers", "Targets and realised features", "2-D Kolmogorov",
                     "Distinction levels"):
         assert heading in report
+
+
+def asked_windows(out: Path) -> list[tuple[int, str, list[tuple[str, int, float, float]]]]:
+    """(number, kind, [(source, robot, t_start, t_end)]) of every question, in the order asked; the
+    window ends from the feedback store (the log of questions keeps the starts)."""
+    with FeedbackStore(out / "feedback.sqlite") as store:
+        refs = [r.window for r in store.ratings()] + [w for p in store.preferences() for w in (p.p, p.q)]
+    end = {(r.source, r.robot, r.t_start): r.t_end for r in refs}
+    got = []
+    for number, q in enumerate(questions(out), 1):
+        keys = [(q["source"], q["robot"], q["t_start"])] if q["kind"] == "rate" else \
+            [tuple(q["first"]), tuple(q["second"])]
+        got.append((number, q["kind"], [(*k, end[k]) for k in keys]))
+    return got
+
+
+def assert_view_marks_every_question(out: Path, min_hops: int) -> dict[Path, Rrd]:
+    """Each question's flight has its own .rrd beside its MCAP, showing the whole team (map, 3-D, trust),
+    and every window asked about is marked there; each question sent its focus blueprint once."""
+    files: dict[Path, Rrd] = {}
+    per_file: Counter = Counter()
+    for number, kind, windows in asked_windows(out):
+        for source in {w[0] for w in windows}:
+            per_file[out / Path(source).with_suffix(".rrd")] += 1
+        for i, (source, robot, t0, t1) in enumerate(windows):
+            path = out / Path(source).with_suffix(".rrd")
+            if path not in files:
+                files[path] = Rrd(path)
+                assert len(files[path].recordings) == 1
+                assert_flight_shown(files[path], range(1, 7), min_hops)
+            mine = [(r, a, b) for src, r, a, b in windows if src == source]
+            if len(mine) == len(windows):
+                assert_marked(files[path], number, kind, mine, range(1, 7))
+    assert {p.with_suffix(".mcap") for p in files} == set((out / "flights").glob("flight-*.mcap"))
+    for path, rrd in files.items():
+        assert rrd.blueprints == 1 + per_file[path], path  # live's layout, then one focus per question
+    return files
+
+
+def test_sim_study_rerun_view_shows_each_flight_and_marks_every_question(sim_study):
+    asked = asked_windows(sim_study)
+    assert {k for _, k, _ in asked} == {"rate", "prefer"}
+    assert_view_marks_every_question(sim_study, 60)  # 100 s flights, one hop a second, robots settle first
+
+
+def test_team_unit_study_runs_the_papers_protocol_end_to_end(team_study):
+    flights = assert_flown_through_mavlink(team_study, 3)
+    asked = questions(team_study)
+    assert len(asked) == TEAM_BUDGET  # the budget, every question of it
+    held, pairs = Counter(q["role"] for q in asked)["held_out"], sum(q["kind"] == "prefer" for q in asked)
+    assert held == 3 and pairs == 2 and sum(bool(q.get("target")) for q in asked) == 2
+    rated = [q for q in asked if q["kind"] == "rate"]
+    assert len({q["source"] for q in rated}) == len(rated) == len(flights)  # one flight, one rating per trajectory
+    with FeedbackStore(team_study / "feedback.sqlite") as store:
+        ratings, prefs = store.ratings(), store.preferences()
+    assert len(ratings) + len(prefs) == TEAM_BUDGET
+    for ref in [r.window for r in ratings] + [w for p in prefs for w in (p.p, p.q)]:
+        assert ref.robot == 0 and ref.feature_set == TEAM_SET.id  # team ψ, said so in the store
+        assert ref.t_end - ref.t_start > 60.0  # the whole settled trajectory, not a 10 s window
+        # the trajectory's ψ aggregates the team ψ of its hops: within their range, recomputed from the MCAP
+        hops = np.array([c.ref.row(DEFAULT_FEATURES) for c in collect(team_study / ref.source, "team", every=1)])
+        psi = np.array(ref.row(DEFAULT_FEATURES))
+        assert np.all(psi >= hops.min(axis=0) - 1e-6) and np.all(psi <= hops.max(axis=0) + 1e-6), (psi, hops.min(0))
+    model = STLModel.load(team_study / "model.pt")
+    model.check_feature_set(TEAM_SET)
+    assert "unit `team` (features team/1)" in (team_study / "report.md").read_text()
+    files = assert_view_marks_every_question(team_study, 60)  # a team question marks every robot's path
+    assert len(files) == len(flights)
 
 
 def test_sim_study_model_beats_an_untrained_one_on_held_out_answers(sim_study, fresh_windows):

@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import getpass
 import sys
-import time
 from pathlib import Path
 
 from bridge.commands import UsageError, command
@@ -54,7 +53,7 @@ from trust_monitor.feedback import FeedbackStore, Preference
 from trust_monitor.levels import level_index, nearest_level
 from trust_monitor.pool import UNITS, Candidate, collect
 from trust_monitor.rating import NO_MODEL, Question, RatingSession
-from trust_monitor.views.flights import FlightViews, Window
+from trust_monitor.views.flights import FlightViews, Window, where_line
 from trust_monitor.views.sinks import MODES, ViewTarget
 
 DEFAULT_STORE = Path("logs") / "feedback.sqlite"
@@ -89,12 +88,6 @@ def _who() -> str:
         return "operator"
 
 
-def _clock(t: float, date: bool = False) -> str:
-    """Team time (unix s) as Rerun shows a timestamp: UTC, to a tenth of a second."""
-    text = time.strftime("%Y-%m-%d %H:%M:%S" if date else "%H:%M:%S", time.gmtime(t))
-    return f"{text}.{int(t * 10) % 10}"
-
-
 def _features(c: Candidate) -> str:
     parts = []
     for name, value in c.ref.features.items():
@@ -119,8 +112,7 @@ def _window_lines(c: Candidate, band, model_note: str, model: str, rrd: Path | N
     if rrd is None:
         rrd = Path(r.source).with_suffix(".rrd")  # `live` saves its view beside its recording
         rrd = rrd if rrd.is_file() else None
-    lines.append(f"  in Rerun{f' ({rrd.name})' if rrd is not None else ''}: time {_clock(r.t_start, date=True)}-"
-                 f"{_clock(r.t_end)} UTC" + ("" if r.robot == 0 else f", /trust/uav{r.robot}"))
+    lines.append("  " + where_line(rrd, r.robot, r.t_start, r.t_end))
     return lines
 
 

@@ -7,7 +7,16 @@ learning propose feature targets, flies them (six vehicles: up to six targets a 
 parameter mapping calibrated from the flights so far; asks again, until --budget questions were
 asked (held-out ones included) or the held-out accuracy stops improving. Writes DIR/model.pt (for
 `live --model` and `replay --model`), DIR/feedback.sqlite, DIR/questions.jsonl and DIR/report.md.
-Rerun is not used (`--rerun off` is the only mode): the terminal shows each window's summary.
+
+Each question shows a short summary in the terminal (the window, its features, the current model's
+trust and band) and the flight in Rerun (`--rerun`, as `live`: spawn the viewer with a display, else
+save; serve; off): each flight, once first asked about, is replayed from its MCAP through the monitor
+into a recording of its own, saved as DIR/flights/flight-NNN.rrd (`live`'s view and layout: the map,
+the 3-D team with trails coloured by trust, trust per robot, escalations; the trust there is the
+bundled model's), and the question's windows are marked in it: a line in the event log ("question 4:
+rate uav2, window [t0, t1]"), a bar over the window in the trust plot, the robot's path over the
+window on the map and in 3-D (a pair: both robots, blue and magenta; the team: every robot), and the
+window selected in the time panel (play loops over it). `rerun DIR/flights/*.rrd` opens them all.
 """
 from __future__ import annotations
 
@@ -17,12 +26,16 @@ import sys
 import time
 from pathlib import Path
 
+import trust_monitor.views  # noqa: F401  (first: it silences Rerun's Rust-side log lines)
 from bridge.commands import UsageError, command
+from trust_monitor.default_model import load_model
 from trust_monitor.bench.runner import positive
 from trust_monitor.teaching.answerers import OperatorError, parse_operator
 from trust_monitor.teaching.flights import FlightError
 from trust_monitor.teaching.loop import Study, StudyConfig
 from trust_monitor.teaching import report
+from trust_monitor.views.flights import FlightViews
+from trust_monitor.views.sinks import MODES, ViewTarget
 
 QUICK = {"budget": 30, "seconds": 100.0}
 
@@ -41,8 +54,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="questions to ask, held-out ones included (default 60; 30 with --quick)")
     parser.add_argument("--quick", action="store_true", help="CI-sized: budget 30, 100 s flights")
     parser.add_argument("--out", type=Path, metavar="DIR", help="study folder (default logs/study-<time>)")
-    parser.add_argument("--rerun", choices=("off",), default="off",
-                        help="Rerun viewer: only 'off' is supported (the terminal shows each window)")
+    parser.add_argument("--rerun", choices=MODES, default=None,
+                        help="where the view of each question's flight goes (DIR/flights/flight-NNN.rrd): spawn "
+                             "the viewer, serve it on loopback for a browser, save the .rrd files only, or off "
+                             "(default: spawn with a display and the viewer, else save)")
     parser.add_argument("--seed", type=int, default=0, help="seed of flights, questions and training (default 0)")
     parser.add_argument("--speedup", type=float, default=100.0, help="simulation speed-up (default %(default)s)")
 
@@ -67,14 +82,28 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("logs") / time.strftime("study-%Y%m%d-%H%M%S")
     if (out / "feedback.sqlite").exists():
         raise UsageError(f"{out} already holds a study; choose another --out")
-    study = Study(cfg, answerer, out, progress=True)
+    try:
+        target = ViewTarget(args.rerun)
+    except OSError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    views = None
+    if target.mode != "off":
+        views = FlightViews(target, load_model(None), lambda log: log.with_suffix(".rrd"), announce=False)
+        each = out / "flights" / "flight-NNN.rrd"
+        print(f"rerun: saving {each}, one per flight; open them with: rerun {each.parent / '*.rrd'}"
+              if target.mode == "save" else target.where(f"{each}, one per flight"), file=sys.stderr, flush=True)
+    study = Study(cfg, answerer, out, progress=True, views=views)
     try:
         result = study.run()
-    except (OperatorError, FlightError) as err:
+    except (OperatorError, FlightError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     finally:
         study.store.close()
+        if views is not None:
+            views.close()
+        target.close()
     path = report.write(result, out, "trust-monitor " + shlex.join(sys.argv[1:]))
     scores = report.held_out_scores(result)
     acc = "n/a" if scores["model"] is None else f"{100 * scores['model']:.0f} % (best constant {100 * scores['constant']:.0f} %)"

@@ -46,6 +46,7 @@ class Shown:
     label: str  # "uav3, flight 2, 41-51 s" or "team, flight 4"
     features: dict[str, float]
     trust: tuple[float, float, float] | None = None  # (trust, lower, upper), when a model is fitted
+    rerun: str | None = None  # where it is marked in Rerun ("in Rerun (flight-002.rrd): time ..."), with a view
 
 
 @dataclass(frozen=True)
@@ -118,6 +119,8 @@ class TerminalAnswerer:
         print(f"\nquestion {q.index}/{q.budget}", file=self.out)
         for i, s in enumerate(q.shown):
             print(f"  {'' if len(q.shown) == 1 else f'[{i + 1}] '}{summary_line(s)}", file=self.out)
+            if s.rerun is not None:
+                print(f"  {'' if len(q.shown) == 1 else '    '}{s.rerun}", file=self.out)
         while True:
             print(prompt, end="", file=self.out, flush=True)
             line = self.inp.readline()

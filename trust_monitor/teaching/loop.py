@@ -41,6 +41,7 @@ from trust_monitor.model import STLModel
 from trust_monitor.teaching.answerers import Question, Quit, Shown
 from trust_monitor.teaching.calibration import Calibration, nearest_window
 from trust_monitor.teaching.flights import TEAM_PARAM, FlownWindow, fly_study, trajectory
+from trust_monitor.views.flights import Window, where_line
 
 SPEED_SLAB = 0.75  # m/s either side of a flight's first target speed
 CANDIDATES, JITTER = 4096, 0.15  # active targets: flown windows moved by N(0, JITTER) box units
@@ -113,11 +114,13 @@ class Study:
     """One study into `out` (see the module docstring). `run()` returns the StudyResult.
 
     `evaluate(model) -> dict`, if given, is called after every round; its result is kept in the
-    round's record (the benchmark scores each round's model on its own test sets)."""
+    round's record (the benchmark scores each round's model on its own test sets). `views`
+    (`trust_monitor.views.flights.FlightViews`), if given, shows each question's flight in Rerun with
+    its windows marked, before the question is put."""
 
     def __init__(self, config: StudyConfig, answerer, out: Path, progress: bool = False,
-                 evaluate: Callable[[STLModel], dict] | None = None):
-        self.cfg, self.answerer, self.out, self.evaluate = config, answerer, out, evaluate
+                 evaluate: Callable[[STLModel], dict] | None = None, views=None):
+        self.cfg, self.answerer, self.out, self.evaluate, self.views = config, answerer, out, evaluate, views
         self.out.mkdir(parents=True, exist_ok=True)
         self.store = FeedbackStore(out / "feedback.sqlite")
         self.asked = Asked()
@@ -280,7 +283,7 @@ class Study:
 
     # ------------------------------------------------------------ questions
 
-    def _shown(self, w: FlownWindow) -> Shown:
+    def _shown(self, w: FlownWindow, rrd: Path | None = None) -> Shown:
         start = w.t_start - self._t0(w)
         who = "team" if w.robot == 0 else f"uav{w.robot}"
         label = f"{who}, flight {w.flight}, {start:.0f}-{start + w.t_end - w.t_start:.0f} s"
@@ -288,7 +291,8 @@ class Study:
         if self.model is not None:
             t, lo, hi = self.model.predict_band(w.psi[None])
             trust = (float(t[0]), float(lo[0]), float(hi[0]))
-        return Shown(label, w.features(), trust)
+        where = None if rrd is None else where_line(rrd, w.robot, w.t_start, w.t_end)
+        return Shown(label, w.features(), trust, where)
 
     def _t0(self, w: FlownWindow) -> float:
         return min(x.t_start for x in self.windows if x.flight == w.flight)
@@ -296,13 +300,18 @@ class Study:
     def _question(self, kind: str, windows: list[FlownWindow]) -> Question:
         if self.asked.count >= self.cfg.budget:
             raise RuntimeError("over budget")  # the split guarantees this never happens
-        return Question(kind, tuple(self._shown(w) for w in windows), self.asked.count + 1, self.cfg.budget)
+        number = self.asked.count + 1
+        rrds = [None] * len(windows)
+        if self.views is not None:
+            rrds = self.views.mark(number, kind, [Window(self.out / w.source, w.robot, w.t_start, w.t_end)
+                                                  for w in windows])
+        return Question(kind, tuple(self._shown(w, r) for w, r in zip(windows, rrds)), number, self.cfg.budget)
 
     def _version(self) -> str:
         return self.model.version if self.model is not None else "unfitted"
 
     def _ref(self, w: FlownWindow) -> WindowRef:
-        return WindowRef(w.source, w.robot, w.t_start, w.t_end, w.features())
+        return WindowRef(w.source, w.robot, w.t_start, w.t_end, w.features(), self.cfg.feature_set.id)
 
     def _rate(self, w: FlownWindow, role: str, target: np.ndarray | None = None) -> float | None:
         level = self.answerer.rate(self._question("rate", [w]))

@@ -21,6 +21,7 @@ and selects [t0, t1] in the time panel (the blueprint sent again with `time_sele
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,6 +118,19 @@ def replay_into(view: RerunView, log: str | Path, model, truth: Path | None = No
     return result
 
 
+def clock_text(t: float, date: bool = False) -> str:
+    """Team time (unix s) as Rerun shows a timestamp: UTC, to a tenth of a second."""
+    text = time.strftime("%Y-%m-%d %H:%M:%S" if date else "%H:%M:%S", time.gmtime(t))
+    return f"{text}.{int(t * 10) % 10}"
+
+
+def where_line(rrd: Path | None, robot: int, t0: float, t1: float) -> str:
+    """`in Rerun (flight.rate.rrd): time 2026-01-01 00:00:41.0-00:00:51.0 UTC, /trust/uav3`: where a
+    window is to be seen (robot 0: the team)."""
+    return (f"in Rerun{f' ({rrd.name})' if rrd is not None else ''}: time {clock_text(t0, date=True)}-"
+            f"{clock_text(t1)} UTC" + ("" if robot == 0 else f", /trust/uav{robot}"))
+
+
 @dataclass(frozen=True)
 class Window:
     """One window of a question: its log, robot (0: the team) and team-time span (unix s)."""
@@ -141,12 +155,13 @@ class _Flight:
 class FlightViews:
     """One Rerun recording per log asked about (see the module docstring). `model` scores the trust
     shown (a per-robot model); `rrd_for(log)` is where each log's recording is saved; `truth_for(log)`
-    its simulator truth file, if any (the planned route)."""
+    its simulator truth file, if any (the planned route). `announce`: say where each recording is when
+    it is opened (`study` says it once, for all its flights)."""
 
     def __init__(self, target: ViewTarget, model, rrd_for: Callable[[Path], Path],
-                 truth_for: Callable[[Path], Path | None] = lambda log: None, out=None):
+                 truth_for: Callable[[Path], Path | None] = lambda log: None, announce: bool = True):
         self.target, self.model, self.rrd_for, self.truth_for = target, model, rrd_for, truth_for
-        self.out = target.out if out is None else out
+        self.announce = announce
         self.flights: dict[Path, _Flight] = {}
 
     def flight(self, log: Path) -> _Flight:
@@ -165,7 +180,8 @@ class FlightViews:
 
             replay_into(view, log, self.model, self.truth_for(log), sinks=paths)
             got = self.flights[log] = _Flight(view, rrd, kept[0])
-            print(self.target.where(rrd), file=self.out, flush=True)
+            if self.announce:
+                print(self.target.where(rrd), file=self.target.out, flush=True)
         return got
 
     def mark(self, number: int, kind: str, windows: Sequence[Window]) -> list[Path]:
