@@ -30,6 +30,7 @@ from trust_monitor.operators import reference_operator
 from trust_monitor.pool import collect, model_psi
 from trust_monitor.sitl_flights import Flight, fly
 from trust_monitor.training import read_labels
+from rrd_marks import Rrd, assert_flight_shown, assert_marked
 
 CLI = [sys.executable, "-m", "trust_monitor.cli"]
 # "[3] rate uav2 in f.mcap: ..." and "  1: uav5 in f.mcap: ..." -> robot, team-time start and end
@@ -216,6 +217,34 @@ def test_two_logs_and_the_team_unit(monkeypatch, capsys, tmp_path, flight_log, f
     assert [c.ref.features for c in collect(flight_tlog, "team")] == [c.ref.features for c in team]
 
 
+def test_rerun_view_shows_the_log_and_marks_each_question(monkeypatch, capsys, tmp_path, flight_log):
+    """--rerun save --rrd DIR: the log replayed into its own recording (the whole team on the map, in 3-D
+    and in the trust plot, the stalled uav2's escalation), every question shown marked there once (a
+    question asked again after undo is not marked twice), and the terminal names the file."""
+    views = tmp_path / "views"
+    # q1 rated 3, q2 shown then undo: q1 again, rated 4; q3 a pair: the second; q4 rated 2; q5: quit
+    code, out, err = rate(monkeypatch, capsys, "3\nu\n4\n2\n2\nq\n", flight_log, "--feedback", tmp_path / "fb.sqlite",
+                          "--rerun", "save", "--rrd", views)
+    assert code == 0, err
+    path = views / "flight.rate.rrd"
+    assert f"rerun: saving {path}; open it with: rerun {path}" in err
+    assert not flight_log.with_name("flight.rate.rrd").exists()  # --rrd: not beside the log
+    numbers = [int(n) for n, _ in QUESTION.findall(out)]
+    assert numbers == [1, 2, 1, 3, 4, 5]
+    shown = dict(zip(numbers, zip((k for _, k in QUESTION.findall(out)), asked(out))))  # number -> (kind, windows)
+    assert shown[3][0] == "which" and len(shown[3][1]) == 2
+    assert out.count("in Rerun (flight.rate.rrd): time 2026-01-01 ") == sum(len(w) for w in asked(out))
+    rrd = Rrd(path)
+    assert len(rrd.recordings) == 1
+    assert_flight_shown(rrd, range(1, 7), 40)  # 70 s, robots in the air after about 10 s
+    for number, (kind, windows) in shown.items():
+        assert_marked(rrd, number, "rate" if kind == "rate" else "prefer", windows, range(1, 7))
+    assert rrd.blueprints == 1 + len(shown)  # live's layout, then one focus per question shown
+    starts = [text for _, text in rrd.events() if text.startswith("question 1: ")]
+    assert len(starts) == 2  # its window's start and end, once
+    assert any("uav2 low_trust opened" in text for _, text in rrd.events())  # the monitor's escalation
+
+
 @pytest.mark.parametrize("case, code, says", [
     ("missing log", 1, "missing.mcap"),
     ("no log", 1, "neither an MCAP file nor a tlog"),
@@ -247,7 +276,8 @@ def test_help_lists_every_answer_and_option(monkeypatch, capsys):
     code, text, _ = tm(monkeypatch, capsys, "rate", "--help")
     assert code == 0
     for needle in ("1..5", "1, 2", "skip", "undo", "quit", "--feedback", "--unit", "--model", "--max", "--who",
-                   "logs/feedback.sqlite", "never asked again", "Rerun"):
+                   "logs/feedback.sqlite", "never asked again", "Rerun", "--rerun", "spawn", "serve", "save", "--rrd",
+                   ".rate.rrd", "time panel"):
         assert needle in text, needle
     code, text, _ = tm(monkeypatch, capsys, "train", "--help")
     assert code == 0

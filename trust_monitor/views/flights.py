@@ -170,6 +170,11 @@ class FlightViews:
         got = self.flights.get(log)
         if got is None:
             rrd = self.rrd_for(log)
+            taken = {f.rrd for f in self.flights.values()}
+            for k in range(2, len(taken) + 2):  # two logs of one name (flight.mcap, flight.tlog): one file each
+                if rrd not in taken:
+                    break
+                rrd = self.rrd_for(log).with_stem(f"{self.rrd_for(log).stem}-{k}")
             view = self.target.open(rrd, recording_id=str(log), name=log.name)
             view.on_event(None, f"{log.name}: trust shown by model {self.model.version}")
             kept: list[_Paths] = []
