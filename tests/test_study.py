@@ -278,7 +278,7 @@ def test_calibration_is_monotone_and_inverts():
 
 def test_terminal_answerer_takes_keys_skips_and_quits():
     shown = (Shown("uav1, flight 0, 20-30 s", {"avg_speed": 5.0, "formation_error": 1.0, "heading_variance": 0.02},
-                   (0.3, 0.1, 0.5)),)
+                   (0.3, 0.1, 0.5), "in Rerun (flight-000.rrd): time 2026-01-01 00:00:20.0-00:00:30.0 UTC"),)
     out = io.StringIO()
     person = TerminalAnswerer(io.StringIO("x\n4\ns\nq\n"), out)
     q = Question("rate", shown, 1, 10)
@@ -287,6 +287,7 @@ def test_terminal_answerer_takes_keys_skips_and_quits():
     with pytest.raises(Quit):
         person.rate(q)
     assert "avg_speed 5 m/s" in out.getvalue() and "trust +0.30 [+0.10, +0.50]" in out.getvalue()
+    assert "\n  in Rerun (flight-000.rrd): time 2026-01-01 00:00:20.0-00:00:30.0 UTC\n" in out.getvalue()
     pair = Question("prefer", shown * 2, 2, 10)
     assert TerminalAnswerer(io.StringIO("2\n"), io.StringIO()).prefer(pair) is False
     with pytest.raises(Quit):  # the end of input quits
