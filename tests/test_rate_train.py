@@ -222,13 +222,15 @@ def test_rerun_view_shows_the_log_and_marks_each_question(monkeypatch, capsys, t
     and in the trust plot, the stalled uav2's escalation), every question shown marked there once (a
     question asked again after undo is not marked twice), and the terminal names the file."""
     views = tmp_path / "views"
+    beside = flight_log.with_name("flight.rate.rrd")  # where the other tests' sessions saved theirs
+    before = beside.stat().st_mtime_ns if beside.exists() else None
     # q1 rated 3, q2 shown then undo: q1 again, rated 4; q3 a pair: the second; q4 rated 2; q5: quit
     code, out, err = rate(monkeypatch, capsys, "3\nu\n4\n2\n2\nq\n", flight_log, "--feedback", tmp_path / "fb.sqlite",
                           "--rerun", "save", "--rrd", views)
     assert code == 0, err
     path = views / "flight.rate.rrd"
     assert f"rerun: saving {path}; open it with: rerun {path}" in err
-    assert not flight_log.with_name("flight.rate.rrd").exists()  # --rrd: not beside the log
+    assert (beside.stat().st_mtime_ns if beside.exists() else None) == before  # --rrd: not beside the log
     numbers = [int(n) for n, _ in QUESTION.findall(out)]
     assert numbers == [1, 2, 1, 3, 4, 5]
     shown = dict(zip(numbers, zip((k for _, k in QUESTION.findall(out)), asked(out))))  # number -> (kind, windows)
