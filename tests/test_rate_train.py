@@ -245,6 +245,9 @@ def test_rerun_view_shows_the_log_and_marks_each_question(monkeypatch, capsys, t
     starts = [text for _, text in rrd.events() if text.startswith("question 1: ")]
     assert len(starts) == 2  # its window's start and end, once
     assert any("uav2 low_trust opened" in text for _, text in rrd.events())  # the monitor's escalation
+    hops = [t for s in range(1, 7) for t, _ in rrd.get(f"/map/uav{s}", "GeoPoints:positions")]
+    assert any(text.startswith("flight.mcap: trust shown by model ") for _, text in rrd.events())
+    assert all(min(hops) <= t <= max(hops) for t, _ in rrd.events())  # every line on the flight's own time
 
 
 @pytest.mark.parametrize("case, code, says", [

@@ -176,7 +176,6 @@ class FlightViews:
                     break
                 rrd = self.rrd_for(log).with_stem(f"{self.rrd_for(log).stem}-{k}")
             view = self.target.open(rrd, recording_id=str(log), name=log.name)
-            view.on_event(None, f"{log.name}: trust shown by model {self.model.version}")
             kept: list[_Paths] = []
 
             def paths(ingest: Ingest) -> list[_Paths]:
@@ -184,6 +183,9 @@ class FlightViews:
                 return kept
 
             replay_into(view, log, self.model, self.truth_for(log), sinks=paths)
+            first = min((rows[0][0] for rows in kept[0].rows.values() if rows), default=None)
+            # at the first hop: an event at no team time would go at wall time, far off the flight's
+            view.on_event(first, f"{log.name}: trust shown by model {self.model.version}")
             got = self.flights[log] = _Flight(view, rrd, kept[0])
             if self.announce:
                 print(self.target.where(rrd), file=self.target.out, flush=True)
