@@ -87,7 +87,9 @@ def tm(monkeypatch, capsys, *argv, stdin: str = "") -> tuple[int, str, str]:
 
 
 def rate(monkeypatch, capsys, answers: str, *argv) -> tuple[int, str, str]:
-    return tm(monkeypatch, capsys, "rate", *argv, stdin=answers)
+    """`rate` with scripted answers; without a Rerun view unless the test asks for one (it costs a
+    replay of each log)."""
+    return tm(monkeypatch, capsys, "rate", *argv, *([] if "--rerun" in argv else ["--rerun", "off"]), stdin=answers)
 
 
 def asked(stdout: str) -> list[list[tuple[int, float, float]]]:
