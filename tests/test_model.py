@@ -8,14 +8,19 @@ import os
 import numpy as np
 import pytest
 import torch
+from scipy.stats import norm
 
 from trust_monitor import STLModel
 from trust_monitor.bench.flights import sample_raw_features, sample_robot_windows
+from trust_monitor.bench.study import PAIR_ARMS, PairRun, pair_run
 from trust_monitor.features import (REGISTRY, ROBOT_SET, TEAM_SET, FeatureSet, FeatureSpec, feature_box, mean,
                                     register_feature)
-from trust_monitor.levels import LEVELS, boundary_distance, key_to_level, level_index, nearest_level
-from trust_monitor.model import EnsembleMLP, _level_loss, _preference_loss, custom_feature_set
+from trust_monitor.levels import BOUNDARIES, LEVELS, boundary_distance, key_to_level, level_index, nearest_level
+from trust_monitor.model import (EnsembleMLP, _level_loss, _preference_loss, _rating_nll, _thurstone_nll,
+                                 custom_feature_set)
 from trust_monitor.operators import easy_operator, population
+from trust_monitor.teaching.loop import StudyConfig
+from trust_monitor.training import TRAIN_METHOD
 
 FAST = dict(epochs_levels=150, epochs_preferences=100)
 
@@ -66,6 +71,67 @@ def test_preference_loss_by_hand():
     # pair 1: p preferred, logit 2 * 1 -> -log σ(2); pair 2: logit 0 -> log 2
     expect = (np.log1p(np.exp(-2.0)) + np.log(2.0)) / 2
     assert float(_preference_loss(net, None, None, target, w, fp, fq).detach()) == pytest.approx(expect, rel=1e-6)
+
+
+def test_thurstone_and_ordinal_likelihoods_by_hand():
+    net = EnsembleMLP(3, (4,), 1, 1.0, torch.Generator().manual_seed(0), likelihood="ordinal")
+    with torch.no_grad():
+        net.log_sigma.fill_(np.log(0.2))
+    cuts, sigma = net.thresholds().detach().numpy()[0], 0.2
+    assert cuts == pytest.approx(BOUNDARIES, abs=1e-6)  # they start at the level boundaries
+    fp, fq, target = torch.tensor([[0.3, 0.0]]), torch.tensor([[0.1, 0.4]]), torch.tensor([1.0, 1.0])
+    expect = -norm.logcdf((np.array([0.3, 0.0]) - [0.1, 0.4]) / (np.sqrt(2) * sigma))
+    assert _thurstone_nll(net, fp, fq, target, 0.0).detach().numpy()[0] == pytest.approx(expect, rel=1e-5)
+    lapse = 0.1
+    careless = -np.log(lapse / 2 + (1 - lapse) * norm.cdf(0.2 / (np.sqrt(2) * sigma)))
+    assert float(_thurstone_nll(net, fp[:, :1], fq[:, :1], target[:1], lapse).detach()) == pytest.approx(careless,
+                                                                                                          rel=1e-5)
+    f = torch.tensor([[-0.9, 0.1, 0.9, -2.0]])  # levels 0, 2, 4 and a latent far below every threshold
+    rated = torch.tensor([0, 2, 4, 4])
+    edges = np.concatenate([[-np.inf], cuts, [np.inf]])
+    expect = [-np.log(norm.cdf((edges[k + 1] - v) / sigma) - norm.cdf((edges[k] - v) / sigma))
+              for v, k in zip([-0.9, 0.1, 0.9], [0, 2, 4])]
+    got = _rating_nll(net, f, rated).detach().numpy()[0]
+    assert got[:3] == pytest.approx(expect, rel=1e-5)
+    assert np.isfinite(got[3]) and got[3] > 50  # far in the tail: large, not inf or nan
+
+
+@pytest.mark.parametrize("method", ["joint", "ordinal"])
+def test_joint_likelihood_presets_learn_and_round_trip(tmp_path, method, data):
+    op, psi, levels, test = data
+    m = STLModel(method, seed=2, **FAST).fit_levels(psi[:60], levels[:60])
+    m.fit_preferences(psi[60:80], psi[80:], op.bayes_prefer(psi[60:80], psi[80:]))
+    assert np.mean(m.predict_level(test) == op.bayes_level(test)) > 0.75
+    prob = m.prefer_probability(test[:100], test[100:200])
+    assert np.mean((prob > 0.5) == op.bayes_prefer(test[:100], test[100:200])) > 0.8
+    if method == "ordinal":  # trust is the level scale: its level is the learnt interval holding f
+        with torch.no_grad():
+            f = m._net(m.scaling.apply(test)).numpy()
+            cuts = m._net.thresholds().numpy()
+        inside = LEVELS[(f[..., None] > cuts[:, None, :]).sum(-1)]  # (E, N) each member's level
+        assert np.all(np.diff(cuts, axis=1) > 0)
+        assert np.array_equal(nearest_level(m._members(test, None)), inside)
+    m.save(tmp_path / "m.pt")
+    back = STLModel.load(tmp_path / "m.pt")
+    assert back.config == m.config and np.array_equal(back.predict(test), m.predict(test))
+
+
+def test_joint_preset_is_improved_on_ratings_alone(data):
+    _, psi, levels, test = data
+    a = STLModel("joint", seed=3, **FAST).fit_levels(psi, levels)
+    b = STLModel("improved", seed=3, **FAST).fit_levels(psi, levels)
+    assert np.array_equal(a.predict(test), b.predict(test))
+
+
+def test_pairs_raise_the_level_accuracy_of_what_train_and_study_use():
+    """The preference benchmark's arm that `train` and `study` use, on five participants and a seed
+    the benchmark does not use: 40 pairs asked actively in 4 rounds must beat the 60 ratings alone
+    (measured +0.8 points here; +0.5 is asked)."""
+    arm = next(a for a in PAIR_ARMS if "what study and train use" in a.name)
+    assert arm.method == TRAIN_METHOD and StudyConfig().method == TRAIN_METHOD
+    runs = np.array([pair_run(PairRun(participant, 200), (arm,))[arm.name][:2] for participant in range(0, 10, 2)])
+    without, with_pairs = runs.mean(axis=0)
+    assert with_pairs > without + 0.005, (without, with_pairs)
 
 
 def test_anchor_keeps_task_a_when_strong_and_lets_go_when_weak(data):

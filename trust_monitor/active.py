@@ -143,14 +143,17 @@ PAIR_SCORES = ("close", "boundary")
 
 
 def rank_pairs(model: STLModel, candidates, n: int, *, min_gap: float = 0.25, score: str = "boundary",
-               pool: int = 300) -> np.ndarray:
+               pool: int = 300, trust_gap: float = 0.15) -> np.ndarray:
     """Pick up to ``n`` pairs of candidate rows worth comparing: (n, 2) indices into candidates.
 
     Pairs of random flights are mostly easy (far apart in trust, already ordered right by a model
     fitted to the ratings) and add little; the informative ones are those whose order the model is
-    least sure of. ``score="close"`` ranks pairs by |f(a) − f(b)|; ``"boundary"`` (default) adds the
-    distance of their mean trust to the nearest level boundary, so pairs about a boundary, where the
-    level decisions are made, come first. Pairs closer than ``min_gap`` in box units are skipped
+    least sure of. ``score="close"`` ranks pairs by how far their predicted gap |f(a) − f(b)| is from
+    ``trust_gap``; ``"boundary"`` (default) adds the distance of their mean trust to the nearest level
+    boundary, so pairs about a boundary, where the level decisions are made, come first. Not the
+    closest pairs (``trust_gap=0``): an operator's answer about two nearly equal windows is mostly
+    noise; 0.15 apart, about a boundary, the answer is reliable enough and still news (the benchmark,
+    trust_monitor/README.md, "Preferences must earn their keep"). Pairs closer than ``min_gap`` in box units are skipped
     (nearly the same window twice), and each candidate is used at most once. Only the ``pool`` most
     uncertain candidates (nearest a boundary) are paired, which bounds the cost at pool²/2 pairs.
     """
@@ -161,7 +164,9 @@ def rank_pairs(model: STLModel, candidates, n: int, *, min_gap: float = 0.25, sc
     keep = np.argsort(boundary_distance(trust), kind="stable")[:pool]
     t, z = trust[keep], to_box_unit(candidates[keep], model.features)
     i, j = np.triu_indices(len(keep), 1)
-    s = np.abs(t[i] - t[j]) + (boundary_distance((t[i] + t[j]) / 2) if score == "boundary" else 0.0)
+    s = np.abs(np.abs(t[i] - t[j]) - trust_gap)
+    if score == "boundary":
+        s = s + boundary_distance((t[i] + t[j]) / 2)
     s = np.where(np.linalg.norm(z[i] - z[j], axis=1) >= min_gap, s, np.inf)
     used: set[int] = set()
     out: list[tuple[int, int]] = []

@@ -12,9 +12,23 @@ preset, ``"improved"`` (the default, chosen by the benchmark; see trust_monitor/
 the notes point to: features scaled from the feasible box to [-1, 1], a learnt preference temperature β
 (P(p≻q) = σ(β(f_p − f_q)), which lifts the σ(2) cap of softmax over values in [-1, 1]), a stronger
 anchor λ = 10, and an ensemble of five networks whose spread is the model's uncertainty. Joint training
-on both feedback types (``preferences="joint"``) is an option the benchmark shows to be worse, and
-bootstrapped members did worse while tuning. Every option can be set alone:
-``STLModel("paper", scaling="box")``.
+on both feedback types (``preferences="joint"``) with those losses summed is worse, and bootstrapped
+members did worse while tuning. Every option can be set alone: ``STLModel("paper", scaling="box")``.
+
+**Joint likelihoods** (``likelihood``, with ``preferences="joint"``): one latent f, every answer by
+its own likelihood, ratings and pairs trained together, no anchor:
+
+- ``"gaussian"`` (preset ``"joint"``, what `train` and `study` use): a rating is f + N(0, s²), so task
+  a is the same MSE fit as ``"improved"``; a pair is Thurstone, P(p≻q) = ε/2 + (1 − ε) Φ((f_p −
+  f_q)/(√2 σ)) with σ learnt and ε = ``lapse``. The joint loss is the negative log-likelihood
+  Σ (f − y)²/(2 s²) + Σ pair NLL with s² each member's task-a mean squared residual: a pair then weighs
+  about 2 s² ≈ 0.05 of a rating's mean squared error, where the naive sum of the two means gave the 40
+  pairs as much weight as the 60 ratings (why it lost);
+- ``"ordinal"`` (preset ``"ordinal"``): Chu & Ghahramani 2005, ordinal-probit ratings P(k) = Φ((t_k −
+  f)/σ) − Φ((t_{k−1} − f)/σ) with four learnt thresholds t and the same σ in the Thurstone pairs; f is
+  mapped onto the level scale piecewise linearly (t_k -> the level boundary k), so predict_level is
+  the level whose learnt interval holds f. On 60 ratings it overfits (σ shrinks): 6 points below the
+  MSE fit on ratings alone, so it is an option, not a default.
 
 **The band** (:meth:`STLModel.predict_band`), both presets: ``band_members`` (10) extra networks, each
 trained on a Poisson(1) bootstrap resample of the ratings and pairs, beside the members whose mean is
@@ -56,12 +70,13 @@ import numpy as np
 import torch
 
 from trust_monitor.features import REGISTRY, ROBOT_SET, FeatureSet, feature_box, to_box_unit
-from trust_monitor.levels import level_index, nearest_level
+from trust_monitor.levels import BOUNDARIES, level_index, nearest_level
 
 FORMAT = "stl-model/2"
 OLD_FORMATS = ("stl-model/1",)  # no feature-set version: refused, see STLModel.load
 
 torch.set_num_threads(1)  # once, process-wide: see the module docstring
+ORDINAL_SIGMA0 = 0.15  # the ordinal likelihood's starting noise, mid-range of careful to sloppy raters
 
 
 @dataclass(frozen=True)
@@ -75,6 +90,11 @@ class ModelConfig:
     temperature: str = "fixed"  # "fixed": β stays at `beta`; "learned": β starts at `beta` and is trained
     beta: float = 1.0  # P(p≻q) = σ(β (f_p − f_q)); β = 1 is the paper's softmax(f_p, f_q)
     preferences: str = "sequential"  # "sequential": task b with the λ anchor; "joint": ratings + pairs
+    # "mse": levels regressed, pairs σ(β Δf); "gaussian": the same regression read as ratings ~ N(f, s²),
+    # pairs Thurstone with a learnt σ; "ordinal": ordinal-probit ratings with learnt thresholds and
+    # Thurstone pairs sharing one learnt σ (Chu & Ghahramani 2005). See the module docstring.
+    likelihood: str = "mse"
+    lapse: float = 0.0  # Thurstone pairs: P(p≻q) = lapse/2 + (1 − lapse) Φ(Δf / (√2 σ)); > 0 for careless answers
     lam: float = 1.0  # weight of the L2 anchor to the task-a outputs (sequential task b)
     # Not in the paper; tuned once on seeds the benchmark does not use, shared by both presets.
     epochs_levels: int = 300
@@ -90,11 +110,12 @@ class ModelConfig:
     def __post_init__(self) -> None:
         for name, value, allowed in (("scaling", self.scaling, ("none", "box", "standard")),
                                      ("temperature", self.temperature, ("fixed", "learned")),
-                                     ("preferences", self.preferences, ("sequential", "joint"))):
+                                     ("preferences", self.preferences, ("sequential", "joint")),
+                                     ("likelihood", self.likelihood, ("mse", "ordinal", "gaussian"))):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-        if self.ensemble < 1 or not self.hidden or self.lam < 0 or self.beta <= 0:
-            raise ValueError("ensemble must be >= 1, hidden non-empty, lam >= 0, beta > 0")
+        if self.ensemble < 1 or not self.hidden or self.lam < 0 or self.beta <= 0 or not 0 <= self.lapse < 1:
+            raise ValueError("ensemble must be >= 1, hidden non-empty, lam >= 0, beta > 0, lapse in [0, 1)")
         if (self.band_members < 0 or not 0 < self.band_coverage < 1 or self.band_distance < 0
                 or self.band_floor <= 0):
             raise ValueError("band_members must be >= 0, band_coverage in (0, 1), band_distance >= 0, "
@@ -105,6 +126,11 @@ PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(scaling="none", ensemble=1, temperature="fixed", preferences="sequential"),
     # β starts where rating noise σ ≈ 0.15 puts a Thurstone operator: Φ(Δ/(√2 σ)) ≈ σ(5 Δ)
     "improved": ModelConfig(scaling="box", ensemble=5, temperature="learned", beta=5.0, lam=10.0),
+    # "improved" on ratings alone; pairs join the ratings in one likelihood (Gaussian ratings, Thurstone
+    # pairs) instead of the anchored task b: what `train` and `study` use (trust_monitor/README.md)
+    "joint": ModelConfig(scaling="box", ensemble=5, likelihood="gaussian", preferences="joint"),
+    # Chu & Ghahramani: ordinal-probit ratings with learnt thresholds; benchmarked, overfits 60 ratings
+    "ordinal": ModelConfig(scaling="box", ensemble=5, likelihood="ordinal", preferences="joint"),
 }
 DEFAULT_METHOD = "improved"
 
@@ -131,11 +157,16 @@ class Scaling:
 
 
 class EnsembleMLP(torch.nn.Module):
-    """E independent MLPs F -> hidden... -> 1 (tanh), evaluated together: (N, F) -> (E, N) in [-1, 1]."""
+    """E independent MLPs F -> hidden... -> 1 (tanh), evaluated together: (N, F) -> (E, N) in [-1, 1].
+
+    ``ordinal``: the output is a latent f, and each member also learns four increasing rating
+    thresholds and a noise σ (:meth:`thresholds`, :meth:`sigma`); :meth:`trust` maps f onto the level
+    scale so that each learnt threshold lands on its level boundary."""
 
     def __init__(self, n_in: int, hidden: Sequence[int], members: int, beta: float,
-                 generator: torch.Generator):
+                 generator: torch.Generator, likelihood: str = "mse"):
         super().__init__()
+        self.likelihood = likelihood
         sizes = [n_in, *hidden, 1]
         self.weights = torch.nn.ParameterList()
         self.biases = torch.nn.ParameterList()
@@ -145,6 +176,50 @@ class EnsembleMLP(torch.nn.Module):
             self.biases.append(torch.nn.Parameter((torch.rand(members, 1, b, generator=generator) * 2 - 1) * bound))
         # log β of softmax(β f_p, β f_q); trained only when the temperature is learnt
         self.log_beta = torch.nn.Parameter(torch.full((members, 1), float(np.log(beta))))
+        if self.ordinal:  # first threshold, then softplus gaps: increasing by construction; start at the boundaries
+            gaps = np.diff(BOUNDARIES)
+            start = np.concatenate([BOUNDARIES[:1], np.log(np.expm1(gaps))])
+            self.cut_params = torch.nn.Parameter(torch.tensor(start, dtype=torch.float32).repeat(members, 1))
+        if self.thurstone:
+            self.log_sigma = torch.nn.Parameter(torch.full((members, 1), float(np.log(ORDINAL_SIGMA0))))
+
+    @property
+    def ordinal(self) -> bool:
+        return self.likelihood == "ordinal"
+
+    @property
+    def thurstone(self) -> bool:
+        """Pairs by a Thurstone likelihood with a learnt σ (not σ(β Δf))."""
+        return self.likelihood != "mse"
+
+    def likelihood_parameters(self) -> list[torch.nn.Parameter]:
+        """The thresholds and σ of the likelihood (trained without weight decay); [] for "mse"."""
+        return [p for p in (getattr(self, "cut_params", None), getattr(self, "log_sigma", None)) if p is not None]
+
+    def thresholds(self) -> torch.Tensor:
+        """(E, 4) each member's increasing rating thresholds on the latent scale."""
+        first, gaps = self.cut_params[:, :1], torch.nn.functional.softplus(self.cut_params[:, 1:])
+        return torch.cat([first, first + gaps.cumsum(dim=1)], dim=1)
+
+    def sigma(self) -> torch.Tensor:
+        """(E, 1) each member's noise σ of the latent, shared by ratings and pairs."""
+        return self.log_sigma.exp()
+
+    def trust(self, f: torch.Tensor) -> torch.Tensor:
+        """(E, N) outputs -> (E, N) trust on the level scale: f itself, or for an ordinal net the
+        piecewise-linear map through (threshold k -> BOUNDARIES[k]), the ends of [-1, 1] at ±1 (or a
+        quarter beyond the outer thresholds), so that nearest_level gives the level whose learnt
+        interval holds f."""
+        if not self.ordinal:
+            return f
+        cuts = self.thresholds()
+        knots = torch.cat([torch.minimum(cuts[:, :1] - 0.25, torch.tensor(-1.0)), cuts,
+                           torch.maximum(cuts[:, -1:] + 0.25, torch.tensor(1.0))], dim=1)  # (E, 6)
+        values = torch.tensor([-1.0, *BOUNDARIES, 1.0], dtype=f.dtype)
+        k = torch.searchsorted(knots.contiguous(), f.contiguous()).clamp(1, knots.shape[1] - 1)
+        x0, x1 = knots.gather(1, k - 1), knots.gather(1, k)
+        share = ((f - x0) / (x1 - x0)).clamp(0.0, 1.0)
+        return values[k - 1] + share * (values[k] - values[k - 1])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = x.expand(self.log_beta.shape[0], *x.shape)
@@ -240,15 +315,19 @@ class STLModel:
         level_index(levels)  # refuses values that are not levels
         cfg = self.config
         self.scaling = Scaling.fit(cfg.scaling, psi, self.features)
-        self._net = EnsembleMLP(psi.shape[1], cfg.hidden, cfg.ensemble, cfg.beta, self._generator)
-        self._band_net = (EnsembleMLP(psi.shape[1], cfg.hidden, cfg.band_members, cfg.beta, self._band_generator)
-                          if cfg.band_members else None)
+        self._net = self._new_net(cfg.ensemble, self._generator)
+        self._band_net = self._new_net(cfg.band_members, self._band_generator) if cfg.band_members else None
         self._ratings = _Ratings(psi, levels)
         x, y = self.scaling.apply(psi), torch.as_tensor(levels, dtype=torch.float32)
         w = self._sample_weights(len(psi))
         w_band = self._band_weights(len(psi))
         self._band = _Band(to_box_unit(psi, self.features), w_band.numpy(), math.inf)
-        self._train(cfg.epochs_levels, lambda net, w: _level_loss(net(x), y, w), (w, w_band), train_beta=False)
+        if cfg.likelihood == "ordinal":
+            rated = torch.as_tensor(level_index(levels))
+            level_loss = lambda net, w: _mean(_rating_nll(net, net(x), rated), w)  # noqa: E731
+        else:
+            level_loss = lambda net, w: _level_loss(net(x), y, w)  # noqa: E731
+        self._train(cfg.epochs_levels, level_loss, (w, w_band), train_beta=False)
         self._calibrate_band()
         return self
 
@@ -269,16 +348,37 @@ class STLModel:
         xp, xq = self.scaling.apply(psi_p), self.scaling.apply(psi_q)
         target = torch.as_tensor(prefer.astype(bool), dtype=torch.float32)
         weights = (self._sample_weights(len(prefer)), self._band_weights(len(prefer)))
-        learn_beta = self.config.temperature == "learned"
-        if self.config.preferences == "joint":
+        cfg = self.config
+        ordinal, thurstone = cfg.likelihood == "ordinal", cfg.likelihood != "mse"
+        learn_beta = cfg.temperature == "learned" and not thurstone  # a Thurstone likelihood's scale is σ
+
+        def pair_loss(net, wp, fp, fq):
+            if thurstone:
+                return _mean(_thurstone_nll(net, fp, fq, target, cfg.lapse), wp)
+            return _preference_loss(net, xp, xq, target, wp, fp, fq)
+
+        if cfg.preferences == "joint":
             x, y = self.scaling.apply(self._ratings.psi), torch.as_tensor(self._ratings.levels, dtype=torch.float32)
+            rated = torch.as_tensor(level_index(self._ratings.levels))
             # the band members keep task a's weights of the ratings: out of bag stays out of bag
             rating_weights = {id(self._net): self._sample_weights(len(y)),
                               id(self._band_net): torch.as_tensor(self._band.in_bag)}
+            with torch.no_grad():  # "gaussian": each member's rating noise s² (E,), its task-a mean squared residual
+                noise = {id(net): ((rating_weights[id(net)] * (net(x) - y) ** 2).sum(dim=1)
+                                   / rating_weights[id(net)].sum(dim=1).clamp(min=1)) for net in self._nets()}
 
             def loss(net, wp):
-                return (_level_loss(net(x), y, rating_weights[id(net)])
-                        + _preference_loss(net, xp, xq, target, wp))
+                wr, fp, fq = rating_weights[id(net)], net(xp), net(xq)
+                if not thurstone:
+                    return _level_loss(net(x), y, wr) + pair_loss(net, wp, fp, fq)
+                pairs = (wp * _thurstone_nll(net, fp, fq, target, cfg.lapse)).sum(dim=1)
+                if ordinal:  # one likelihood over every answer: each rating and each pair counts once
+                    nll = (wr * _rating_nll(net, net(x), rated)).sum(dim=1) + pairs
+                    return (nll / (wr.sum(dim=1) + wp.sum(dim=1)).clamp(min=1)).sum()
+                # "gaussian": ratings ~ N(f, s²), so the log-likelihood is Σ (f − y)²/(2 s²) + Σ pair NLL;
+                # times 2 s² / N, so that its ratings' part is task a's loss and weight decay means the same
+                total = (wr * (net(x) - y) ** 2).sum(dim=1) + 2 * noise[id(net)] * pairs
+                return (total / wr.sum(dim=1).clamp(min=1)).sum()
         else:
             with torch.no_grad():
                 anchors = {id(net): (net(xp), net(xq)) for net in self._nets()}
@@ -288,10 +388,15 @@ class STLModel:
                 fp, fq = net(xp), net(xq)
                 anchor_p, anchor_q = anchors[id(net)]
                 keep = ((fp - anchor_p) ** 2 + (fq - anchor_q) ** 2).mean(dim=1).sum()
-                return _preference_loss(net, xp, xq, target, wp, fp, fq) + lam * keep
+                return pair_loss(net, wp, fp, fq) + lam * keep
         self._train(self.config.epochs_preferences, loss, weights, train_beta=learn_beta)
         self._calibrate_band()
         return self
+
+    def _new_net(self, members: int, generator: torch.Generator) -> EnsembleMLP:
+        cfg = self.config
+        return EnsembleMLP(len(self.features), cfg.hidden, members, cfg.beta, generator,
+                           likelihood=cfg.likelihood)
 
     def _nets(self) -> list[EnsembleMLP]:
         return [self._net] if self._band_net is None else [self._net, self._band_net]
@@ -316,8 +421,10 @@ class STLModel:
         nets = self._nets()
         for net in nets:
             net.log_beta.requires_grad_(train_beta)
-        params = [p for net in nets for p in net.parameters() if p.requires_grad]
-        opt = torch.optim.Adam(params, lr=self.config.lr, weight_decay=self.config.weight_decay)
+        free = [p for net in nets for p in net.likelihood_parameters()]
+        params = [p for net in nets for p in net.parameters() if p.requires_grad and all(p is not f for f in free)]
+        groups = [{"params": params}] + ([{"params": free, "weight_decay": 0.0}] if free else [])
+        opt = torch.optim.Adam(groups, lr=self.config.lr, weight_decay=self.config.weight_decay)
         for _ in range(epochs):
             opt.zero_grad(set_to_none=True)
             sum(loss_fn(net, w) for net, w in zip(nets, weights)).backward()
@@ -352,15 +459,16 @@ class STLModel:
         """psi (N, F), checked -> (the prediction (N,), the band members' trust (B, N) or None)."""
         x = self.scaling.apply(psi)
         with torch.no_grad():
-            trust = self._net(x).numpy().astype(float).mean(axis=0)
-            extra = None if self._band_net is None else self._band_net(x).numpy().astype(float)
+            trust = self._net.trust(self._net(x)).numpy().astype(float).mean(axis=0)
+            extra = None if self._band_net is None else self._band_net.trust(self._band_net(x)).numpy().astype(float)
         return trust, extra
 
     def _members(self, psi, feature_names) -> np.ndarray:
         """(E, N) the trust of each member of the prediction."""
         self._require_fitted()
         with torch.no_grad():
-            return self._net(self.scaling.apply(self._check_psi(psi, feature_names))).numpy().astype(float)
+            f = self._net(self.scaling.apply(self._check_psi(psi, feature_names)))
+            return self._net.trust(f).numpy().astype(float)
 
     def _require_fitted(self, *, band: bool = False) -> None:
         if self._net is None:
@@ -425,10 +533,19 @@ class STLModel:
         return members.mean(axis=0), members.std(axis=0)
 
     def prefer_probability(self, psi_p, psi_q, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
-        """(M, F), (M, F) -> (M,) the model's P(p preferred over q) = σ(β (f_p − f_q)), member mean."""
-        fp, fq = self._members(psi_p, feature_names), self._members(psi_q, feature_names)
-        beta = np.exp(self._net.log_beta.detach().numpy().astype(float))  # (E, 1)
-        return (1.0 / (1.0 + np.exp(-beta * (fp - fq)))).mean(axis=0)
+        """(M, F), (M, F) -> (M,) the model's P(p preferred over q), member mean: σ(β (f_p − f_q)), or
+        for the ordinal likelihood lapse/2 + (1 − lapse) Φ((f_p − f_q)/(√2 σ)) on the latent f."""
+        self._require_fitted()
+        xp = self.scaling.apply(self._check_psi(psi_p, feature_names))
+        xq = self.scaling.apply(self._check_psi(psi_q, feature_names))
+        net = self._net
+        with torch.no_grad():
+            if net.thurstone:
+                target = torch.ones(len(xp))
+                return np.exp(-_thurstone_nll(net, net(xp), net(xq), target, self.config.lapse).numpy()
+                              .astype(float)).mean(axis=0)
+            logit = net.log_beta.exp() * (net(xp) - net(xq))
+            return torch.sigmoid(logit).numpy().astype(float).mean(axis=0)
 
     @property
     def beta(self) -> float:
@@ -520,11 +637,11 @@ class STLModel:
                         float(state["band"]["q"]))
         m._generator.set_state(state["generators"]["main"])
         m._band_generator.set_state(state["generators"]["band"])
-        cfg, width = m.config, len(m.features)
-        m._net = EnsembleMLP(width, cfg.hidden, cfg.ensemble, cfg.beta, torch.Generator())
+        cfg = m.config
+        m._net = m._new_net(cfg.ensemble, torch.Generator())
         m._net.load_state_dict(state["weights"])
         if cfg.band_members:
-            m._band_net = EnsembleMLP(width, cfg.hidden, cfg.band_members, cfg.beta, torch.Generator())
+            m._band_net = m._new_net(cfg.band_members, torch.Generator())
             m._band_net.load_state_dict(state["band_weights"])
         return m
 
@@ -546,6 +663,40 @@ class STLModel:
 def _level_loss(f: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Task a, summed over members: f (E, N), y (N,), w (E, N) sample weights."""
     return ((w * (f - y) ** 2).sum(dim=1) / w.sum(dim=1).clamp(min=1)).sum()
+
+
+def _mean(nll: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(E, N) per-answer losses, (E, N) weights -> the members' weighted means, summed."""
+    return ((w * nll).sum(dim=1) / w.sum(dim=1).clamp(min=1)).sum()
+
+
+_FAR = 50.0  # stands in for ±∞ as the outer edges of the ordinal intervals (finite gradients)
+
+
+def _rating_nll(net: EnsembleMLP, f: torch.Tensor, rated: torch.Tensor) -> torch.Tensor:
+    """Ordinal probit: −log(Φ((t_k − f)/σ) − Φ((t_{k−1} − f)/σ)) of each rating's level index k.
+
+    f (E, N) latent, rated (N,) level indices 0..4 -> (E, N)."""
+    cuts = net.thresholds()
+    far = torch.full_like(cuts[:, :1], _FAR)
+    upper = torch.cat([cuts, far], dim=1)[:, rated]
+    lower = torch.cat([-far, cuts], dim=1)[:, rated]
+    a, b = (upper - f) / net.sigma(), (lower - f) / net.sigma()
+    # Φ(a) − Φ(b) = Φ(−b) − Φ(−a): take the side where both sit low, so neither CDF rounds to 1
+    flip = b > 0
+    a, b = torch.where(flip, -b, a), torch.where(flip, -a, b)
+    log_a, log_b = torch.special.log_ndtr(a), torch.special.log_ndtr(b)
+    return -(log_a + torch.log1p(-torch.exp((log_b - log_a).clamp(max=-1e-7))))
+
+
+def _thurstone_nll(net: EnsembleMLP, fp: torch.Tensor, fq: torch.Tensor, target: torch.Tensor,
+                   lapse: float) -> torch.Tensor:
+    """−log P(the answer), P(p≻q) = lapse/2 + (1 − lapse) Φ((f_p − f_q)/(√2 σ)).
+
+    fp, fq (E, M) latent, target (M,) 1 = p preferred -> (E, M)."""
+    z = (2 * target - 1) * (fp - fq) / (math.sqrt(2.0) * net.sigma())
+    careless = torch.tensor(math.log(lapse / 2) if lapse > 0 else -math.inf)
+    return -torch.logaddexp(careless, math.log1p(-lapse) + torch.special.log_ndtr(z))
 
 
 def _preference_loss(net: EnsembleMLP, xp, xq, target, w, fp=None, fq=None) -> torch.Tensor:

@@ -135,16 +135,26 @@ class PairArm:
     method: str  # STLModel preset
     pairs: str  # "random" raw flights, or "active" (active.rank_pairs over a pool of raw flights)
     options: tuple = ()  # STLModel options, (name, value) pairs
+    gap: float = 0.15  # active: rank_pairs' trust_gap (0: the closest pairs)
+    rounds: int = 1  # active: asked in this many rounds, the model refitted on the answers so far after each
 
 
 PAIR_ARMS = (
     PairArm("paper: random pairs (the paper's formulation)", "paper", "random"),
     PairArm("default: random pairs", "improved", "random"),
+    PairArm("default: active pairs, closest", "improved", "active", gap=0.0),
+    PairArm("default, λ = 1: active pairs, closest", "improved", "active", (("lam", 1.0),), gap=0.0),
+    PairArm("default, λ = 30, β = 10 fixed: active pairs, closest", "improved", "active",
+            (("lam", 30.0), ("temperature", "fixed"), ("beta", 10.0)), gap=0.0),
     PairArm("default: active pairs", "improved", "active"),
-    PairArm("default, λ = 1: random pairs", "improved", "random", (("lam", 1.0),)),
-    PairArm("default, λ = 1: active pairs", "improved", "active", (("lam", 1.0),)),
-    PairArm("default, λ = 30, β = 10 fixed: active pairs", "improved", "active",
-            (("lam", 30.0), ("temperature", "fixed"), ("beta", 10.0))),
+    PairArm("default: active pairs, 4 rounds", "improved", "active", rounds=4),
+    PairArm("naive joint (level MSE + pair cross-entropy): active pairs, 4 rounds", "improved", "active",
+            (("preferences", "joint"),), rounds=4),
+    PairArm("ordinal (Chu & Ghahramani): active pairs, 4 rounds", "ordinal", "active", rounds=4),
+    PairArm("joint: random pairs", "joint", "random"),
+    PairArm("joint: active pairs, closest", "joint", "active", gap=0.0),
+    PairArm("joint: active pairs", "joint", "active"),
+    PairArm("joint: active pairs, 4 rounds (what study and train use)", "joint", "active", rounds=4),
 )
 
 
@@ -154,7 +164,7 @@ class PairRun:
     seed: int
 
 
-def pair_run(spec: PairRun) -> dict:
+def pair_run(spec: PairRun, arms: tuple[PairArm, ...] = PAIR_ARMS) -> dict:
     """{arm name: (level accuracy without pairs, with, share of pairs ordered right before, mean |Δu|)}."""
     from trust_monitor.active import rank_pairs
     from trust_monitor.bench.flights import sample_raw_features
@@ -171,20 +181,29 @@ def pair_run(spec: PairRun) -> dict:
     pool = sample_raw_features(PAIR_POOL, rng)
     random_p, random_q = sample_raw_features(PAIRS, rng), sample_raw_features(PAIRS, rng)
     out = {}
-    for arm in PAIR_ARMS:
-        m = STLModel(arm.method, seed=spec.seed * 1000 + spec.participant, feature_set=TEAM_SET,
-                     band_members=0, **dict(arm.options)).fit_levels(raw, levels)
-        before = float(np.mean(m.predict_level(test) == bayes))
-        if arm.pairs == "random":
-            p, q = random_p, random_q
-        else:
-            idx = rank_pairs(m, pool, PAIRS)
-            p, q = pool[idx[:, 0]], pool[idx[:, 1]]
-        answers = op.prefer(p, q, np.random.default_rng([spec.seed, spec.participant, 56]))
-        right = float(np.mean((m.predict(p) > m.predict(q)) == op.bayes_prefer(p, q)))
+    for arm in arms:
+        rated = STLModel(arm.method, seed=spec.seed * 1000 + spec.participant, feature_set=TEAM_SET,
+                         band_members=0, **dict(arm.options)).fit_levels(raw, levels)
+        answer_rng = np.random.default_rng([spec.seed, spec.participant, 56])
+        m, p, q, answers = rated, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=bool)
+        free = np.ones(len(pool), dtype=bool)  # pool rows not asked yet
+        rounds = arm.rounds if arm.pairs == "active" else 1
+        for r in range(rounds):
+            n = PAIRS * (r + 1) // rounds - len(answers)
+            if arm.pairs == "random":
+                new_p, new_q = random_p, random_q
+            else:
+                rows = np.flatnonzero(free)
+                idx = rows[rank_pairs(m, pool[rows], n, trust_gap=arm.gap)]
+                free[idx.ravel()] = False
+                new_p, new_q = pool[idx[:, 0]], pool[idx[:, 1]]
+            answers = np.concatenate([answers, op.prefer(new_p, new_q, answer_rng)])
+            p, q = np.vstack([p, new_p]), np.vstack([q, new_q])
+            m = copy.deepcopy(rated).fit_preferences(p, q, answers)
+        right = float(np.mean((rated.predict(p) > rated.predict(q)) == op.bayes_prefer(p, q)))
         gap = float(np.mean(np.abs(op.utility(p) - op.utility(q))))
-        m = copy.deepcopy(m).fit_preferences(p, q, answers)
-        out[arm.name] = (before, float(np.mean(m.predict_level(test) == bayes)), right, gap)
+        out[arm.name] = (float(np.mean(rated.predict_level(test) == bayes)),
+                         float(np.mean(m.predict_level(test) == bayes)), right, gap)
     return out
 
 
