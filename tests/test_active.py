@@ -146,12 +146,14 @@ def test_rank_pairs_picks_pairs_the_model_is_unsure_of():
     psi = rng.uniform(low, high, (60, 3))
     m = STLModel(seed=0, feature_set=TEAM_SET, band_members=0).fit_levels(psi, easy_operator().bayes_level(psi))
     pool = rng.uniform(low, high, (200, 3))
-    idx = rank_pairs(m, pool, 20)
-    assert idx.shape == (20, 2) and len(set(idx.ravel())) == 40  # each candidate at most once
     t = m.predict(pool)
-    gap = np.abs(t[idx[:, 0]] - t[idx[:, 1]])
     random_gap = np.abs(t[rng.integers(0, 200, 200)] - t[rng.integers(0, 200, 200)])
-    assert np.median(gap) < 0.25 * np.median(random_gap)
-    assert np.median(boundary_distance((t[idx[:, 0]] + t[idx[:, 1]]) / 2)) < 0.1
     z = to_box_unit(pool)
-    assert np.all(np.linalg.norm(z[idx[:, 0]] - z[idx[:, 1]], axis=1) >= 0.25)
+    for trust_gap in (0.15, 0.0):  # the default: 0.15 apart in predicted trust; 0: the closest pairs
+        idx = rank_pairs(m, pool, 20, trust_gap=trust_gap)
+        assert idx.shape == (20, 2) and len(set(idx.ravel())) == 40  # each candidate at most once
+        gap = np.abs(t[idx[:, 0]] - t[idx[:, 1]])
+        assert np.median(np.abs(gap - trust_gap)) < 0.02 and np.median(gap) < 0.3 * np.median(random_gap)
+        assert np.median(boundary_distance((t[idx[:, 0]] + t[idx[:, 1]]) / 2)) < 0.1
+        assert np.all(np.linalg.norm(z[idx[:, 0]] - z[idx[:, 1]], axis=1) >= 0.25)
+    assert np.array_equal(rank_pairs(m, pool, 20), rank_pairs(m, pool, 20, trust_gap=0.15))

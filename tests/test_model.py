@@ -19,8 +19,6 @@ from trust_monitor.levels import BOUNDARIES, LEVELS, boundary_distance, key_to_l
 from trust_monitor.model import (EnsembleMLP, _level_loss, _preference_loss, _rating_nll, _thurstone_nll,
                                  custom_feature_set)
 from trust_monitor.operators import easy_operator, population
-from trust_monitor.teaching.loop import StudyConfig
-from trust_monitor.training import TRAIN_METHOD
 
 FAST = dict(epochs_levels=150, epochs_preferences=100)
 
@@ -123,12 +121,11 @@ def test_joint_preset_is_improved_on_ratings_alone(data):
     assert np.array_equal(a.predict(test), b.predict(test))
 
 
-def test_pairs_raise_the_level_accuracy_of_what_train_and_study_use():
-    """The preference benchmark's arm that `train` and `study` use, on five participants and a seed
-    the benchmark does not use: 40 pairs asked actively in 4 rounds must beat the 60 ratings alone
-    (measured +0.8 points here; +0.5 is asked)."""
-    arm = next(a for a in PAIR_ARMS if "what study and train use" in a.name)
-    assert arm.method == TRAIN_METHOD and StudyConfig().method == TRAIN_METHOD
+def test_pairs_raise_the_level_accuracy_of_the_joint_likelihood():
+    """The preference benchmark's joint arm asked as the study asks (4 rounds), on five participants
+    and a seed the benchmark does not use: 40 active pairs must beat the 60 ratings alone (measured
+    +0.8 points here; +0.5 is asked)."""
+    arm = next(a for a in PAIR_ARMS if a.method == "joint" and a.rounds == 4)
     runs = np.array([pair_run(PairRun(participant, 200), (arm,))[arm.name][:2] for participant in range(0, 10, 2)])
     without, with_pairs = runs.mean(axis=0)
     assert with_pairs > without + 0.005, (without, with_pairs)

@@ -18,7 +18,7 @@ members did worse while tuning. Every option can be set alone: ``STLModel("paper
 **Joint likelihoods** (``likelihood``, with ``preferences="joint"``): one latent f, every answer by
 its own likelihood, ratings and pairs trained together, no anchor:
 
-- ``"gaussian"`` (preset ``"joint"``, what `train` and `study` use): a rating is f + N(0, s²), so task
+- ``"gaussian"`` (preset ``"joint"``, `train --method joint`): a rating is f + N(0, s²), so task
   a is the same MSE fit as ``"improved"``; a pair is Thurstone, P(p≻q) = ε/2 + (1 − ε) Φ((f_p −
   f_q)/(√2 σ)) with σ learnt and ε = ``lapse``. The joint loss is the negative log-likelihood
   Σ (f − y)²/(2 s²) + Σ pair NLL with s² each member's task-a mean squared residual: a pair then weighs
@@ -127,7 +127,7 @@ PRESETS: dict[str, ModelConfig] = {
     # β starts where rating noise σ ≈ 0.15 puts a Thurstone operator: Φ(Δ/(√2 σ)) ≈ σ(5 Δ)
     "improved": ModelConfig(scaling="box", ensemble=5, temperature="learned", beta=5.0, lam=10.0),
     # "improved" on ratings alone; pairs join the ratings in one likelihood (Gaussian ratings, Thurstone
-    # pairs) instead of the anchored task b: what `train` and `study` use (trust_monitor/README.md)
+    # pairs) instead of the anchored task b: the preference benchmark's best arm (trust_monitor/README.md)
     "joint": ModelConfig(scaling="box", ensemble=5, likelihood="gaussian", preferences="joint"),
     # Chu & Ghahramani: ordinal-probit ratings with learnt thresholds; benchmarked, overfits 60 ratings
     "ordinal": ModelConfig(scaling="box", ensemble=5, likelihood="ordinal", preferences="joint"),

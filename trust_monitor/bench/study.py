@@ -154,7 +154,7 @@ PAIR_ARMS = (
     PairArm("joint: random pairs", "joint", "random"),
     PairArm("joint: active pairs, closest", "joint", "active", gap=0.0),
     PairArm("joint: active pairs", "joint", "active"),
-    PairArm("joint: active pairs, 4 rounds (what study and train use)", "joint", "active", rounds=4),
+    PairArm("joint: active pairs, 4 rounds", "joint", "active", rounds=4),
 )
 
 

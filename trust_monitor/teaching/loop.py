@@ -41,7 +41,6 @@ from trust_monitor.model import STLModel
 from trust_monitor.teaching.answerers import Question, Quit, Shown
 from trust_monitor.teaching.calibration import Calibration, nearest_window
 from trust_monitor.teaching.flights import TEAM_PARAM, FlownWindow, fly_study, trajectory
-from trust_monitor.training import TRAIN_METHOD
 
 SPEED_SLAB = 0.75  # m/s either side of a flight's first target speed
 CANDIDATES, JITTER = 4096, 0.15  # active targets: flown windows moved by N(0, JITTER) box units
@@ -60,7 +59,7 @@ class StudyConfig:
     pair_share: float = 0.15
     random_share: float = 1 / 3  # of the training ratings, from random flights
     patience: int = 3  # active rounds without a better held-out accuracy before stopping
-    method: str = TRAIN_METHOD
+    method: str = "improved"
 
     def __post_init__(self) -> None:
         if self.unit not in ("robot", "team"):
