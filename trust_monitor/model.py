@@ -22,8 +22,8 @@ its own likelihood, ratings and pairs trained together, no anchor:
   a is the same MSE fit as ``"improved"``; a pair is Thurstone, P(p≻q) = ε/2 + (1 − ε) Φ((f_p −
   f_q)/(√2 σ)) with σ learnt and ε = ``lapse``. The joint loss is the negative log-likelihood
   Σ (f − y)²/(2 s²) + Σ pair NLL with s² each member's task-a mean squared residual: a pair then weighs
-  about 2 s² ≈ 0.05 of a rating's mean squared error, where the naive sum of the two means gave the 40
-  pairs as much weight as the 60 ratings (why it lost);
+  about 2 s² (0.06-0.11 for the benchmark's operators) of a rating's squared error, where the naive
+  sum of the two means gave 40 pairs as much weight as 60 ratings (why it lost);
 - ``"ordinal"`` (preset ``"ordinal"``): Chu & Ghahramani 2005, ordinal-probit ratings P(k) = Φ((t_k −
   f)/σ) − Φ((t_{k−1} − f)/σ) with four learnt thresholds t and the same σ in the Thurstone pairs; f is
   mapped onto the level scale piecewise linearly (t_k -> the level boundary k), so predict_level is
@@ -76,7 +76,7 @@ FORMAT = "stl-model/2"
 OLD_FORMATS = ("stl-model/1",)  # no feature-set version: refused, see STLModel.load
 
 torch.set_num_threads(1)  # once, process-wide: see the module docstring
-ORDINAL_SIGMA0 = 0.15  # the ordinal likelihood's starting noise, mid-range of careful to sloppy raters
+SIGMA0 = 0.15  # the Thurstone / ordinal likelihood's starting noise, mid-range of careful to sloppy raters
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ class ModelConfig:
     # pairs Thurstone with a learnt σ; "ordinal": ordinal-probit ratings with learnt thresholds and
     # Thurstone pairs sharing one learnt σ (Chu & Ghahramani 2005). See the module docstring.
     likelihood: str = "mse"
-    lapse: float = 0.0  # Thurstone pairs: P(p≻q) = lapse/2 + (1 − lapse) Φ(Δf / (√2 σ)); > 0 for careless answers
+    lapse: float = 0.0  # Thurstone pairs: P(p≻q) = lapse/2 + (1 − lapse) Φ(Δf / (√2 σ)); > 0: careless answers
     lam: float = 1.0  # weight of the L2 anchor to the task-a outputs (sequential task b)
     # Not in the paper; tuned once on seeds the benchmark does not use, shared by both presets.
     epochs_levels: int = 300
@@ -159,9 +159,10 @@ class Scaling:
 class EnsembleMLP(torch.nn.Module):
     """E independent MLPs F -> hidden... -> 1 (tanh), evaluated together: (N, F) -> (E, N) in [-1, 1].
 
-    ``ordinal``: the output is a latent f, and each member also learns four increasing rating
-    thresholds and a noise σ (:meth:`thresholds`, :meth:`sigma`); :meth:`trust` maps f onto the level
-    scale so that each learnt threshold lands on its level boundary."""
+    ``likelihood`` (ModelConfig's): "gaussian" and "ordinal" members also learn a noise σ
+    (:meth:`sigma`); "ordinal" ones make the output a latent f and learn four increasing rating
+    thresholds (:meth:`thresholds`), and :meth:`trust` maps f onto the level scale so that each learnt
+    threshold lands on its level boundary."""
 
     def __init__(self, n_in: int, hidden: Sequence[int], members: int, beta: float,
                  generator: torch.Generator, likelihood: str = "mse"):
@@ -176,12 +177,12 @@ class EnsembleMLP(torch.nn.Module):
             self.biases.append(torch.nn.Parameter((torch.rand(members, 1, b, generator=generator) * 2 - 1) * bound))
         # log β of softmax(β f_p, β f_q); trained only when the temperature is learnt
         self.log_beta = torch.nn.Parameter(torch.full((members, 1), float(np.log(beta))))
-        if self.ordinal:  # first threshold, then softplus gaps: increasing by construction; start at the boundaries
+        if self.ordinal:  # the first threshold, then softplus gaps (increasing); they start at the boundaries
             gaps = np.diff(BOUNDARIES)
             start = np.concatenate([BOUNDARIES[:1], np.log(np.expm1(gaps))])
             self.cut_params = torch.nn.Parameter(torch.tensor(start, dtype=torch.float32).repeat(members, 1))
         if self.thurstone:
-            self.log_sigma = torch.nn.Parameter(torch.full((members, 1), float(np.log(ORDINAL_SIGMA0))))
+            self.log_sigma = torch.nn.Parameter(torch.full((members, 1), float(np.log(SIGMA0))))
 
     @property
     def ordinal(self) -> bool:
