@@ -153,8 +153,8 @@ def rank_pairs(model: STLModel, candidates, n: int, *, min_gap: float = 0.25, sc
     boundary, so pairs about a boundary, where the level decisions are made, come first. Not the
     closest pairs (``trust_gap=0``): an operator's answer about two nearly equal windows is mostly
     noise; 0.15 apart, about a boundary, the answer is reliable enough and still news (the benchmark,
-    trust_monitor/README.md, "Preferences must earn their keep"). Pairs closer than ``min_gap`` in box units are skipped
-    (nearly the same window twice), and each candidate is used at most once. Only the ``pool`` most
+    trust_monitor/README.md, "Preferences must earn their keep"). Pairs closer than ``min_gap`` in box
+    units are skipped (nearly the same window twice), and each candidate is used at most once. Only the ``pool`` most
     uncertain candidates (nearest a boundary) are paired, which bounds the cost at pool²/2 pairs.
     """
     if score not in PAIR_SCORES:
