@@ -1,4 +1,4 @@
-"""`trust-monitor train STORE... [--out MODEL] [--method improved|paper] [--holdout 0.2] [--seed S]
+"""`trust-monitor train STORE... [--out MODEL] [--method improved|joint|ordinal|paper] [--holdout 0.2] [--seed S]
 [--unit robot|team] [--force]`: an operator's answers -> a trust model file.
 
 Reads the ratings and preferences of one or more feedback stores (from `rate`, `live`, `study`; an
@@ -39,7 +39,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, metavar="MODEL", help="model file (default: logs/model-<UTC time>.pt)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     parser.add_argument("--method", choices=sorted(PRESETS), default=DEFAULT_METHOD,
-                        help="improved (default) or the paper's exact formulation")
+                        help="improved (default), joint (the pairs in one likelihood with the ratings), ordinal, "
+                             "or paper (the paper's exact formulation)")
     parser.add_argument("--holdout", type=float, default=0.2, metavar="SHARE",
                         help="share of each kind of answer held out to measure the model (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the split and the training (default 0)")
