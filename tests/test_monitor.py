@@ -118,9 +118,10 @@ def test_the_benchmarks_policy_re_run_on_the_records_opens_what_the_live_run_ope
     assert [a[:2] for a in again] == [a[:2] for a in live] and len(live) >= 3
     assert again == live
     quick = {a[:2]: a[2] for a in policy_alarms(result, PolicyConfig(dwell_hops=1))}
+    sooner = PolicyConfig().dwell_hops - 1  # hops
     for sysid, reason, t in again:
         if reason == "low_trust":
-            assert quick[(sysid, reason)] <= t - 2.0  # two hops sooner
+            assert quick[(sysid, reason)] <= t - sooner
 
 
 @pytest.fixture(scope="module")

@@ -47,7 +47,9 @@ SCHEMA = {
 @dataclass(frozen=True)
 class PolicyConfig:
     boundary: float = -0.25  # low trust: below this (the boundary between level 0 and -0.5)
-    dwell_hops: int = 3
+    # 2, not 3: windows overlap by 9 s, so a third hop filters no blip a second does not; in `bench
+    # escalation` it only added 1 s to every low-trust latency (the same recall and false alarms)
+    dwell_hops: int = 2
     hysteresis: float = 0.1
     recover_s: float = 5.0
     battery_remaining: float = 0.10

@@ -203,7 +203,7 @@ def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
     """team_pos (T, R, 3) m, NaN where a robot has no sample; slots (R, 3) or None, NaN rows unknown;
     team_heading (T, R) rad or None, at times t (T,) s -> the TeamReference (see the module docstring)."""
     team_pos = np.asarray(team_pos, dtype=float)
-    present = np.isfinite(team_pos).all(axis=-1)  # (T, R)
+    present = np.isfinite(team_pos @ np.ones(team_pos.shape[-1]))  # (T, R), as in robust_location
     slotted = np.zeros(team_pos.shape[1], bool) if slots is None else np.isfinite(slots).all(axis=1)
     slotted &= present.any(axis=0)  # a slot helps only with a sample
     if slotted.any():
@@ -214,7 +214,7 @@ def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
         build = np.isfinite(base).all(axis=1)
     compensated = np.where(build[None, :, None], team_pos - np.where(build[:, None], base, 0.0), np.nan)
     c = robust_location(compensated, MIN_RADIUS_M)
-    used = np.where(slotted[:, None], base, _mean_offset(team_pos, c))
+    used = base if slotted.all() else np.where(slotted[:, None], base, _mean_offset(team_pos, c))
     return TeamReference(pos=c, slots=used, estimated=~slotted, heading=_team_course(team_heading, t, len(c)))
 
 

@@ -21,7 +21,7 @@ Figures (with 95 % confidence intervals; flights are the independent unit):
 - operator prompts per hour (escalations + questions) against a schedule that asks about every
   robot every 60 s;
 - per-feature threshold alarms (formation error, heading variance, speed away from the team's,
-  each with the same 3-hop dwell) tuned on separate seeds to the monitor's recall: their false
+  each with the policy's dwell) tuned on separate seeds to the monitor's recall: their false
   alarms at that recall.
 """
 from __future__ import annotations
@@ -47,7 +47,7 @@ TRUST_KINDS = ("drift", "erratic_heading", "speed_surge", "stall", "gps_glitch")
 RULE_OF = {**{k: "low_trust" for k in TRUST_KINDS}, "link_loss": "link_lost", "battery_sag": "battery_critical"}
 RECALL_WINDOW_S = 30.0
 SCHEDULE_PERIOD_S = 60.0  # the baseline: ask about every robot once a minute
-DWELLS = (1, 2, 3)  # dwells re-run on the same records (3, the default, checks the re-run against live)
+DWELLS = (1, 2, 3)  # dwells re-run on the same records (the default's row checks the re-run against live)
 
 
 HELP = "recall, false alarms, latency and prompts on fault flights of the fake SITL, vs threshold alarms"
@@ -202,8 +202,8 @@ def policy_alarms(result: FlightResult, config: PolicyConfig) -> list[tuple[int,
             for e in policy.on_hop(t, recs, now) if e["event"] == "open"]
 
 
-def threshold_alarms(result: FlightResult, thresholds: tuple[float, float, float], dwell: int = 3
-                     ) -> list[tuple[int, str, float]]:
+def threshold_alarms(result: FlightResult, thresholds: tuple[float, float, float],
+                     dwell: int = PolicyConfig().dwell_hops) -> list[tuple[int, str, float]]:
     """Per-feature alarms: formation error > a, heading variance > b, or |speed - team median| > c,
     `dwell` flying hops running; one alarm per robot until it is quiet for `dwell` hops. Link and
     battery are left to the same rules as the monitor's (not counted here)."""
@@ -371,9 +371,10 @@ def render(r: dict) -> str:
         "high speed-up loses some, and a robot silent for 3 s of team time is link_lost).",
         f"Threshold alarms tuned to: formation error > {t['threshold']['formation_error_m']} m, heading variance > "
         f"{t['threshold']['heading_variance']}, |speed − team median| > {t['threshold']['speed_off_team_mps']} m/s "
-        f"(3-hop dwell); their latency median {t['threshold_latency_median_s']:.1f} s vs the monitor's "
+        f"({PolicyConfig().dwell_hops}-hop dwell, as the policy's); their latency median {t['threshold_latency_median_s']:.1f} s vs the monitor's "
         f"{t['monitor_latency_median_s']:.1f} s on the trust faults.",
-        "The policy re-run on the same trust records with other dwells (3 hops, the default, is the live run): " + "; ".join(
+        f"The policy re-run on the same trust records with other dwells ({PolicyConfig().dwell_hops} hops, the "
+        "default, is the live run): " + "; ".join(
             f"{d} hop{'s' if d > 1 else ''}: recall {v['recall']:.1%}, {v['false_per_hour']:.2f} false per "
             f"healthy robot-hour, latency median {v['latency_median_s']:.1f} s" for d, v in r["dwells"].items()) + ".",
     ]
