@@ -3,7 +3,9 @@ only them?
 
 Flights of six fake-SITL vehicles (the product's real path: loopback UDP, the bridge's Ingest, slots
 asked over MAVLink, the bundled model, the escalation policy), each with one or two faults of random
-kind on random robots at random onsets, scored against the simulator's ground-truth record.
+kind on random robots at random onsets, scored against the simulator's ground-truth record. About half
+the vehicles of a flight are sloppy but tolerable (a loose slot or a swaying heading, within what the
+reference operator still trusts): healthy robots the monitor must leave alone.
 
 Which rule is meant to catch which fault:
 - trust (``low_trust``): drift, erratic_heading, speed_surge, stall, gps_glitch — they move the
@@ -68,7 +70,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------- flights
 
 def bench_flight(seed: int, seconds: float, speedup: float) -> Flight:
-    """Six vehicles flying the task tidily, one or two faults of random kind, robot and onset."""
+    """Six vehicles, one or two faults of random kind, robot and onset; about half the vehicles fly
+    sloppier than the rest, within what the operator still tolerates (`sloppy_vehicles`)."""
     rng = np.random.default_rng(50_000 + seed)
     kinds = (*TRUST_KINDS, "link_loss")
     robots = rng.choice(np.arange(1, 7), size=int(rng.integers(1, 3)), replace=False)
@@ -79,7 +82,22 @@ def bench_flight(seed: int, seconds: float, speedup: float) -> Flight:
         duration = f"+{rng.uniform(15, 40):.0f}" if kind == "link_loss" else ""
         faults.append(f"{sysid}:{kind}@{onset:.0f}{duration}")
     return Flight(seed=seed, seconds=seconds, speedup=speedup, faults=tuple(faults),
-                  team_params={"TM_CRUISE_SPD": float(rng.uniform(3.0, 9.0))})
+                  team_params={"TM_CRUISE_SPD": float(rng.uniform(3.0, 9.0))}, vehicle_params=sloppy_vehicles(seed))
+
+
+def sloppy_vehicles(seed: int) -> dict[int, dict[str, float]]:
+    """Each vehicle, with probability 1/2, keeps its slot loosely (TM_FORM_ERR 1-2.3 m) or sways its
+    heading (TM_HDG_JIT 0.05-0.15), one of the two: either alone leaves the reference operator's trust
+    at 0.12-0.28 (level 0 or 0.5, not low), so a healthy robot like that must not be escalated; a
+    threshold alarm tight enough to catch the faults fires on it. A tidy team makes every threshold
+    look good (measured: 0.09 false alarms per robot-hour, the monitor's figure)."""
+    rng = np.random.default_rng(70_000 + seed)  # its own stream: the faults stay as they were
+    out = {}
+    for sysid in range(1, 7):
+        if rng.random() < 0.5:
+            out[sysid] = ({"TM_FORM_ERR": float(rng.uniform(1.0, 2.3))} if rng.random() < 0.5
+                          else {"TM_HDG_JIT": float(rng.uniform(0.05, 0.15))})
+    return out
 
 
 @dataclass
