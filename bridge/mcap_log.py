@@ -158,14 +158,9 @@ class Recorder:
         """Record a chunk's bytes as they crossed the link (/mavlink/rx, or /mavlink/tx if sent)."""
         encoding = "mavlink" if chunk.data[:1] == b"\xfe" else "mavlink2"
         key = (chunk.tx, chunk.link, encoding)
-        cid = self._raw_channels.get(key)
-        if cid is None:
-            with self._lock:
-                cid = self._raw_channels.get(key)
-                if cid is None:
-                    cid = self._raw_channels[key] = self._channel(
-                        TX_TOPIC if chunk.tx else RX_TOPIC, encoding, 0,
-                        {"link": chunk.link, "direction": "tx" if chunk.tx else "rx"})
+        cid = self._channel_id(self._raw_channels, key, lambda: self._channel(
+            TX_TOPIC if chunk.tx else RX_TOPIC, encoding, 0,
+            {"link": chunk.link, "direction": "tx" if chunk.tx else "rx"}))
         self._add(cid, chunk.recv_ns, chunk.data)
 
     def add_topic(self, topic: str, schema: dict, schema_name: str | None = None) -> None:
@@ -178,10 +173,8 @@ class Recorder:
         """Write one JSON message (a dict, or anything json serialisable) on `topic`."""
         t = self.clock() if log_time_ns is None else log_time_ns
         data = json_bytes(obj)
-        cid = self._topics.get(topic)
-        if cid is None:
-            with self._lock:
-                cid = self._json_channel(topic, schema_from_sample(json.loads(data)), None)
+        cid = self._channel_id(self._topics, topic,
+                               lambda: self._json_channel(topic, schema_from_sample(json.loads(data)), None))
         self._add(cid, t, data)
 
     def on_state(self, sysid: int, state: Any) -> None:
@@ -198,12 +191,8 @@ class Recorder:
         fix = _location_fix(sysid, state, now)
         if fix is not None:
             topic = location_topic(sysid)
-            cid = self._topics.get(topic)
-            if cid is None:
-                with self._lock:
-                    cid = self._topics.get(topic)
-                    if cid is None:
-                        cid = self._topics[topic] = self._channel(topic, "protobuf", self._location_schema)
+            cid = self._channel_id(self._topics, topic,
+                                   lambda: self._channel(topic, "protobuf", self._location_schema))
             self._add(cid, now, fix)
 
     def flush(self) -> None:
@@ -252,6 +241,16 @@ class Recorder:
         self.close()
 
     # ---- internals
+
+    def _channel_id(self, table: dict, key, register: Callable[[], int]) -> int:
+        """The channel of `key` in `table`, registered (under the lock, once) on first use."""
+        cid = table.get(key)
+        if cid is None:
+            with self._lock:
+                cid = table.get(key)
+                if cid is None:
+                    cid = table[key] = register()
+        return cid
 
     def _add(self, cid: int, log_time: int, data: bytes) -> None:
         """Queue a message, and write the queue if the lock is free. The writer never waits for the

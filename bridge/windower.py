@@ -187,9 +187,7 @@ class Windower:
     def _limits(self, live: Collection[int], final: bool) -> list[tuple[int, Track, float]]:
         """(sysid, track, team time up to which its windows may be cut) for each robot with samples.
         Runs for every sample that passes a window end: two plain passes over the robots."""
-        if final:
-            return [(s, tr, tr.latest) for s, tr in self.tracks.items() if len(tr)]
-        held = [tr.latest for s, tr in self.tracks.items() if s in live and len(tr)]
+        held = [] if final else [tr.latest for s, tr in self.tracks.items() if s in live and len(tr)]
         if not held:
             return [(s, tr, tr.latest) for s, tr in self.tracks.items() if len(tr)]
         floor = max(held) - self.config.max_lag_s  # further behind: out of sync

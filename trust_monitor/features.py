@@ -138,13 +138,12 @@ def robust_location(x: np.ndarray, min_radius: float) -> np.ndarray:
     does not make the reference jump); the median where every robot is beyond. With fewer than
     MIN_TEAM robots at an instant, the plain mean of those present; NaN where none is.
     """
-    ones = np.ones(x.shape[-1])  # sums over the few coordinates as matmuls: numpy's fastest path here
-    valid = np.isfinite(x @ ones)  # (T, R): finite only if every coordinate is
+    valid = _known(x)  # (T, R)
     n = valid.sum(axis=1)  # (T,)
     every = bool(valid.all())
     med = np.median(x, axis=1) if every else _nanmedian_robots(np.where(valid[..., None], x, np.nan), n)
     off = x - med[:, None, :]
-    dist = np.sqrt((off * off) @ ones)  # (T, R), NaN where not valid
+    dist = np.sqrt((off * off) @ np.ones(x.shape[-1]))  # (T, R), NaN where not valid; a matmul sums fastest
     # one radius for the whole window, from every robot-instant: an instant's own median distance
     # flickers (three robots of a swaying team can be close together at one instant)
     pooled = dist[valid & (n >= MIN_TEAM)[:, None]]
@@ -155,6 +154,12 @@ def robust_location(x: np.ndarray, min_radius: float) -> np.ndarray:
     w = weight.sum(axis=1)[:, None]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(w > 0, total / w, med)  # every robot far out at one instant: the median
+
+
+def _known(x: np.ndarray) -> np.ndarray:
+    """x (..., D) -> (...) bool: every coordinate finite. Their sum by a matmul, numpy's fastest way
+    over a few coordinates (a NaN or inf anywhere makes it non-finite)."""
+    return np.isfinite(x @ np.ones(x.shape[-1]))
 
 
 def _median(v: np.ndarray) -> float:
@@ -203,7 +208,7 @@ def team_reference(team_pos: np.ndarray, slots: np.ndarray | None,
     """team_pos (T, R, 3) m, NaN where a robot has no sample; slots (R, 3) or None, NaN rows unknown;
     team_heading (T, R) rad or None, at times t (T,) s -> the TeamReference (see the module docstring)."""
     team_pos = np.asarray(team_pos, dtype=float)
-    present = np.isfinite(team_pos @ np.ones(team_pos.shape[-1]))  # (T, R), as in robust_location
+    present = _known(team_pos)  # (T, R)
     slotted = np.zeros(team_pos.shape[1], bool) if slots is None else np.isfinite(slots).all(axis=1)
     slotted &= present.any(axis=0)  # a slot helps only with a sample
     if slotted.any():

@@ -549,7 +549,8 @@ class STLModel:
 
     def prefer_probability(self, psi_p, psi_q, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """(M, F), (M, F) -> (M,) the model's P(p preferred over q), member mean: σ(β (f_p − f_q)), or
-        for the ordinal likelihood lapse/2 + (1 − lapse) Φ((f_p − f_q)/(√2 σ)) on the latent f."""
+        for a Thurstone likelihood ("gaussian", "ordinal") lapse/2 + (1 − lapse) Φ((f_p − f_q)/(√2 σ)) on
+        the latent f."""
         self._require_fitted()
         xp = self.scaling.apply(self._check_psi(psi_p, feature_names))
         xq = self.scaling.apply(self._check_psi(psi_q, feature_names))
@@ -675,14 +676,14 @@ class STLModel:
         return psi
 
 
-def _level_loss(f: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Task a, summed over members: f (E, N), y (N,), w (E, N) sample weights."""
-    return ((w * (f - y) ** 2).sum(dim=1) / w.sum(dim=1).clamp(min=1)).sum()
-
-
 def _mean(nll: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """(E, N) per-answer losses, (E, N) weights -> the members' weighted means, summed."""
     return ((w * nll).sum(dim=1) / w.sum(dim=1).clamp(min=1)).sum()
+
+
+def _level_loss(f: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Task a, summed over members: f (E, N), y (N,), w (E, N) sample weights."""
+    return _mean((f - y) ** 2, w)
 
 
 _FAR = 50.0  # stands in for ±∞ as the outer edges of the ordinal intervals (finite gradients)
@@ -720,7 +721,7 @@ def _preference_loss(net: EnsembleMLP, xp, xq, target, w, fp=None, fq=None) -> t
     fq = net(xq) if fq is None else fq
     logit = net.log_beta.exp() * (fp - fq)  # (E, M): 2-class softmax = sigmoid of the difference
     ce = torch.nn.functional.binary_cross_entropy_with_logits(logit, target.expand_as(logit), reduction="none")
-    return ((w * ce).sum(dim=1) / w.sum(dim=1).clamp(min=1)).sum()
+    return _mean(ce, w)
 
 
 def _write_atomically(path: Path, data: bytes) -> None:

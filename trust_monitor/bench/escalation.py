@@ -88,9 +88,9 @@ def bench_flight(seed: int, seconds: float, speedup: float) -> Flight:
 def sloppy_vehicles(seed: int) -> dict[int, dict[str, float]]:
     """Each vehicle, with probability 1/2, keeps its slot loosely (TM_FORM_ERR 1-2.3 m) or sways its
     heading (TM_HDG_JIT 0.05-0.15), one of the two: either alone leaves the reference operator's trust
-    at 0.12-0.28 (level 0 or 0.5, not low), so a healthy robot like that must not be escalated; a
-    threshold alarm tight enough to catch the faults fires on it. A tidy team makes every threshold
-    look good (measured: 0.09 false alarms per robot-hour, the monitor's figure)."""
+    at 0.12-0.28 (level 0 or 0.5, not low), so a healthy robot like that must not be escalated, and
+    threshold alarms tuned on such flights must sit above it (a tidy team let them sit at the grid's
+    most sensitive corner)."""
     rng = np.random.default_rng(70_000 + seed)  # its own stream: the faults stay as they were
     out = {}
     for sysid in range(1, 7):
@@ -289,6 +289,11 @@ def tune_thresholds(flights: list[FlightResult], recall: float) -> tuple[float, 
     return best or fallback
 
 
+def _median(values) -> float:
+    """The median of some latencies, NaN if there are none."""
+    return float(np.median(values)) if len(values) else math.nan
+
+
 def boot_ci(values_by_flight: list[tuple[float, float]], n: int = 2000, seed: int = 0) -> tuple[float, float]:
     """95 % bootstrap CI (over flights) of sum(num) / sum(den) from (num, den) per flight."""
     rng = np.random.default_rng(seed)
@@ -319,7 +324,7 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
     for d in DWELLS:
         sd = total([score_alarms(f, policy_alarms(f, PolicyConfig(dwell_hops=d))) for f in test])
         dwells[d] = {"recall": sd.recall, "false_per_hour": sd.false_per_hour,
-                     "latency_median_s": float(np.median(sd.latencies)) if sd.latencies else math.nan}
+                     "latency_median_s": _median(sd.latencies)}
 
     def lat_ci(q: float) -> list[float]:
         if len(lat) < 2:
@@ -339,7 +344,7 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
         "false_by_reason": m.false_by_reason,
         "kernel_drops": sum(f.kernel_drops or 0 for f in test + tune),
         "flights_with_drops": sum(1 for f in test + tune if f.kernel_drops),
-        "latency_median_s": float(np.median(lat)) if len(lat) else math.nan, "latency_median_ci": lat_ci(50),
+        "latency_median_s": _median(lat), "latency_median_ci": lat_ci(50),
         "latency_p90_s": float(np.percentile(lat, 90)) if len(lat) else math.nan, "latency_p90_ci": lat_ci(90),
         "prompts_per_hour": prompts_per_hour, "schedule_prompts_per_hour": schedule_per_hour,
         "prompt_reduction": 1.0 - prompts_per_hour / schedule_per_hour,
@@ -349,10 +354,8 @@ def report(test: list[FlightResult], tune: list[FlightResult], wall_s: float) ->
                          "threshold": {"formation_error_m": thresholds[0], "heading_variance": thresholds[1],
                                        "speed_off_team_mps": thresholds[2]},
                          "threshold_recall": base.recall, "threshold_false_per_hour": base.false_per_hour,
-                         "threshold_latency_median_s": float(np.median(base.latencies)) if base.latencies
-                         else math.nan,
-                         "monitor_latency_median_s": float(np.median(trust_m.latencies)) if trust_m.latencies
-                         else math.nan,
+                         "threshold_latency_median_s": _median(base.latencies),
+                         "monitor_latency_median_s": _median(trust_m.latencies),
                          "threshold_false_ci": boot_ci([(s.false, s.healthy_hours) for s in base_per]),
                          "monitor_false_ci": boot_ci([(s.false, s.healthy_hours) for s in trust_per])},
     }
