@@ -157,3 +157,20 @@ def test_rank_pairs_picks_pairs_the_model_is_unsure_of():
         assert np.median(boundary_distance((t[idx[:, 0]] + t[idx[:, 1]]) / 2)) < 0.1
         assert np.all(np.linalg.norm(z[idx[:, 0]] - z[idx[:, 1]], axis=1) >= 0.25)
     assert np.array_equal(rank_pairs(m, pool, 20), rank_pairs(m, pool, 20, trust_gap=0.15))
+
+
+def test_rank_pairs_prefers_pairs_the_members_disagree_about():
+    rng = np.random.default_rng(4)
+    low, high = feature_box()
+    psi = rng.uniform(low, high, (40, 3))
+    m = STLModel(seed=1, feature_set=TEAM_SET, band_members=0).fit_levels(psi, easy_operator().bayes_level(psi))
+    pool = rng.uniform(low, high, (200, 3))
+    members = m.predict_members(pool)
+    assert members.shape == (5, 200) and np.allclose(members.mean(axis=0), m.predict(pool))
+
+    def spread(idx):  # the members' disagreement about each chosen pair's gap
+        return np.median((members[:, idx[:, 0]] - members[:, idx[:, 1]]).std(axis=0))
+
+    off, on = rank_pairs(m, pool, 20, disagreement=0.0), rank_pairs(m, pool, 20)
+    assert spread(on) > 1.3 * spread(off)
+    assert np.array_equal(on, rank_pairs(m, pool, 20, disagreement=2.0))

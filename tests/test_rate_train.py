@@ -319,7 +319,7 @@ def test_train_reports_held_out_figures_and_the_model_loads_in_replay(monkeypatc
     held = int(0.2 * n + 0.5)
     assert re.search(rf"trained on\s+{n - held}\s+16", report) and re.search(rf"held out\s+{held}\s+4", report)
     model = STLModel.load(out)
-    assert model.feature_set == ROBOT_SET and model.method == "improved" and model.version in report
+    assert model.feature_set == ROBOT_SET and model.method == "joint" and model.version in report
     # the held-out ratings are the store's ratings the model did not train on: recompute the figures
     with FeedbackStore(operator_store) as fb:
         ratings = fb.ratings()

@@ -142,8 +142,23 @@ def _greedy_kcenter(points: np.ndarray, labelled: np.ndarray, n: int) -> np.ndar
 PAIR_SCORES = ("close", "boundary")
 
 
+def pair_score(members_a: np.ndarray, members_b: np.ndarray, *, trust_gap: float = 0.15, score: str = "boundary",
+               disagreement: float = 2.0) -> np.ndarray:
+    """How worth comparing each pair is, smaller first: members_a, members_b (E, P), each ensemble
+    member's trust of the pairs' first and second windows -> (P,). See :func:`rank_pairs`."""
+    if score not in PAIR_SCORES:
+        raise ValueError(f"score must be one of {PAIR_SCORES}, got {score!r}")
+    ta, tb = members_a.mean(axis=0), members_b.mean(axis=0)
+    s = np.abs(np.abs(ta - tb) - trust_gap)
+    if score == "boundary":
+        s = s + boundary_distance((ta + tb) / 2)
+    if disagreement:
+        s = s - disagreement * (members_a - members_b).std(axis=0)
+    return s
+
+
 def rank_pairs(model: STLModel, candidates, n: int, *, min_gap: float = 0.25, score: str = "boundary",
-               pool: int = 300, trust_gap: float = 0.15) -> np.ndarray:
+               pool: int = 300, trust_gap: float = 0.15, disagreement: float = 2.0) -> np.ndarray:
     """Pick up to ``n`` pairs of candidate rows worth comparing: (n, 2) indices into candidates.
 
     Pairs of random flights are mostly easy (far apart in trust, already ordered right by a model
@@ -152,21 +167,21 @@ def rank_pairs(model: STLModel, candidates, n: int, *, min_gap: float = 0.25, sc
     ``trust_gap``; ``"boundary"`` (default) adds the distance of their mean trust to the nearest level
     boundary, so pairs about a boundary, where the level decisions are made, come first. Not the
     closest pairs (``trust_gap=0``): an operator's answer about two nearly equal windows is mostly
-    noise; 0.15 apart, about a boundary, the answer is reliable enough and still news (the benchmark,
-    trust_monitor/README.md, "Preferences must earn their keep"). Pairs closer than ``min_gap`` in box
-    units are skipped (nearly the same window twice), and each candidate is used at most once. Only the ``pool`` most
-    uncertain candidates (nearest a boundary) are paired, which bounds the cost at pool²/2 pairs.
+    noise; 0.15 apart, about a boundary, the answer is reliable enough and still news. Then
+    ``disagreement`` times the spread (std over the ensemble's members) of the predicted gap f(a) − f(b)
+    is taken off: among such pairs, those the members disagree about are the ones an answer settles
+    (query by committee; 0 turns it off, and a single network has no spread). The benchmark,
+    trust_monitor/README.md "Preferences must earn their keep", measured both; 2.0 was chosen on seeds
+    it does not use. Pairs closer than ``min_gap`` in box units are skipped (nearly the same window
+    twice), and each candidate is used at most once. Only the ``pool`` most uncertain candidates
+    (nearest a boundary) are paired, which bounds the cost at pool²/2 pairs.
     """
-    if score not in PAIR_SCORES:
-        raise ValueError(f"score must be one of {PAIR_SCORES}, got {score!r}")
     candidates = np.asarray(candidates, dtype=float)
-    trust = model.predict(candidates)
-    keep = np.argsort(boundary_distance(trust), kind="stable")[:pool]
-    t, z = trust[keep], to_box_unit(candidates[keep], model.features)
+    members = model.predict_members(candidates)  # (E, C)
+    keep = np.argsort(boundary_distance(members.mean(axis=0)), kind="stable")[:pool]
+    m, z = members[:, keep], to_box_unit(candidates[keep], model.features)
     i, j = np.triu_indices(len(keep), 1)
-    s = np.abs(np.abs(t[i] - t[j]) - trust_gap)
-    if score == "boundary":
-        s = s + boundary_distance((t[i] + t[j]) / 2)
+    s = pair_score(m[:, i], m[:, j], trust_gap=trust_gap, score=score, disagreement=disagreement)
     s = np.where(np.linalg.norm(z[i] - z[j], axis=1) >= min_gap, s, np.inf)
     used: set[int] = set()
     out: list[tuple[int, int]] = []

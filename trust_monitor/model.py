@@ -133,6 +133,11 @@ PRESETS: dict[str, ModelConfig] = {
     "ordinal": ModelConfig(scaling="box", ensemble=5, likelihood="ordinal", preferences="joint"),
 }
 DEFAULT_METHOD = "improved"
+# What the teaching loop (`study`, `train`, `live --retrain`) fits an operator's answers with. On ratings
+# alone it is the same fit as "improved"; with pairs it is the preference benchmark's best arm
+# (`trust-monitor bench study --part pairs`). DEFAULT_METHOD stays "improved": the paper benchmark's
+# tables and the bundled model were measured and trained with it.
+TEACHING_METHOD = "joint"
 
 
 @dataclass(frozen=True)
@@ -494,6 +499,10 @@ class STLModel:
     def predict(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) trust in [-1, 1] (the ensemble mean)."""
         return self._members(psi, feature_names).mean(axis=0)
+
+    def predict_members(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
+        """psi (N, F) -> (E, N) each member's trust; their mean is :meth:`predict`."""
+        return self._members(psi, feature_names)
 
     def predict_level(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) the nearest trust level of the prediction."""

@@ -5,8 +5,9 @@ and a feedback store. Each question is picked from the windows nobody has answer
 robot and window start: :func:`trust_monitor.pool.window_key`; a window in an answered pair counts
 as answered) by the active-learning pool score (:func:`trust_monitor.active.rank_candidates`) of the
 current model against the ratings already in the store; every ``pair_every``-th question is a pair:
-that pick and the unanswered window (not overlapping it) whose predicted trust is closest to it, the
-pair the model is least sure how to order.
+that pick and the unanswered window (not overlapping it) that makes the pair most worth comparing by
+:func:`trust_monitor.active.pair_score` (about 0.15 apart in predicted trust, about a level boundary,
+where the model's members disagree on the order: what the preference benchmark measured best).
 
 The current model is the one given (``fixed=True``: `rate --model`), else the starting one (the
 bundled model for robot windows, none for team ψ) until the store holds ``MIN_TRAIN_RATINGS`` ratings
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from trust_monitor.active import farthest_first, rank_candidates
+from trust_monitor.active import farthest_first, pair_score, rank_candidates
 from trust_monitor.features import FeatureSet
 from trust_monitor.feedback import FeedbackStore, Preference, Rating
 from trust_monitor.levels import key_to_level
@@ -100,17 +101,17 @@ class RatingSession:
         labelled = model_psi([r.window for r in self.rated], self.names)
         if self.model is None:
             order = farthest_first(psi, labelled, 2, self.names)
-            first, trust = int(order[0]), None
+            first, members = int(order[0]), None
         else:
             # the starting model's confidence is another operator's: choose among all windows, not
             # only its most uncertain quarter, so the first answers spread over what the logs hold
             keep = 1.0 if self.model_note == "starting" else KEEP
             first = int(rank_candidates(self.model, psi, labelled, 1, keep=keep)[0])
-            trust = self.model.predict(psi)
+            members = self.model.predict_members(psi)  # (E, pending)
         self._asked += 1
         picks = [first]
         if self._asked % self.pair_every == 0:
-            second = self._partner(pending, first, trust, order if self.model is None else None)
+            second = self._partner(pending, first, members, order if self.model is None else None)
             if second is not None:
                 picks.append(second)
         windows = tuple(pending[i] for i in picks)
@@ -121,19 +122,19 @@ class RatingSession:
         return Question(self._asked, "prefer" if len(picks) == 2 else "rate", windows,
                         self.model.version if self.model is not None else NO_MODEL, bands)
 
-    def _partner(self, pending: list[Candidate], first: int, trust, order) -> int | None:
-        """The second window of a pair: not overlapping the first; closest in predicted trust (with a
-        model) or the next farthest-first pick (without)."""
+    def _partner(self, pending: list[Candidate], first: int, members, order) -> int | None:
+        """The second window of a pair: not overlapping the first; the best by `pair_score` given the
+        members' trust (E, pending) (with a model) or the next farthest-first pick (without)."""
         a = pending[first].ref
         ok = [i for i, c in enumerate(pending) if i != first and not (
             c.ref.source == a.source and c.ref.robot == a.robot
             and c.ref.t_start < a.t_end and a.t_start < c.ref.t_end)]
         if not ok:
             return None
-        if trust is None:
+        if members is None:
             later = [int(i) for i in order if int(i) in ok]
             return later[0] if later else ok[0]
-        return ok[int(np.argmin(np.abs(trust[ok] - trust[first])))]
+        return ok[int(np.argmin(pair_score(members[:, [first] * len(ok)], members[:, ok])))]
 
     def _refresh_model(self) -> None:
         if self.fixed:

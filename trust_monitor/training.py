@@ -15,7 +15,7 @@ import numpy as np
 
 from trust_monitor.features import FeatureSet
 from trust_monitor.feedback import FeedbackStore, Preference, Rating
-from trust_monitor.model import STLModel
+from trust_monitor.model import TEACHING_METHOD, STLModel
 from trust_monitor.pool import UNITS, model_psi
 
 MIN_TRAIN_RATINGS = 8  # task a on fewer says little, and the band's conformal quantile needs a few
@@ -83,7 +83,7 @@ def split(n: int, holdout: float, rng: np.random.Generator) -> tuple[np.ndarray,
 
 
 def fit(ratings: Sequence[Rating], preferences: Sequence[Preference], feature_set: FeatureSet,
-        method: str = "improved", seed: int = 0) -> STLModel:
+        method: str = TEACHING_METHOD, seed: int = 0) -> STLModel:
     """Task a on the ratings, then task b on the preferences (if any)."""
     names = feature_set.features
     model = STLModel(method, seed=seed, feature_set=feature_set)

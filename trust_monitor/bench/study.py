@@ -39,7 +39,7 @@ from trust_monitor.bench.statistics import Estimate, PairedComparison
 
 HELP = "the study loop against rating random recorded windows; what preference pairs add"
 QUICK = {"operators": 3, "seeds": 1, "labels": 30, "pool_flights": 3, "test_flights": 2, "pair_seeds": 2}
-FULL = {"operators": 10, "seeds": 2, "labels": 60, "pool_flights": 8, "test_flights": 4, "pair_seeds": 5}
+FULL = {"operators": 10, "seeds": 2, "labels": 60, "pool_flights": 12, "test_flights": 12, "pair_seeds": 5}
 FIRST = 6  # the study arm's random-flight ratings before its first active round
 RANDOM_SIZES = (6, 12, 18, 24, 30, 36, 42, 48, 54, 60)
 FLIGHT_S, SPEEDUP = 100.0, 100.0
@@ -137,6 +137,7 @@ class PairArm:
     options: tuple = ()  # STLModel options, (name, value) pairs
     gap: float = 0.15  # active: rank_pairs' trust_gap (0: the closest pairs)
     rounds: int = 1  # active: asked in this many rounds, the model refitted on the answers so far after each
+    disagreement: float = 2.0  # active: rank_pairs' weight of the members' disagreement (0: off)
 
 
 PAIR_ARMS = (
@@ -146,6 +147,7 @@ PAIR_ARMS = (
     PairArm("default, λ = 1: active pairs, closest", "improved", "active", (("lam", 1.0),), gap=0.0),
     PairArm("default, λ = 30, β = 10 fixed: active pairs, closest", "improved", "active",
             (("lam", 30.0), ("temperature", "fixed"), ("beta", 10.0)), gap=0.0),
+    PairArm("default: active pairs, members' disagreement off", "improved", "active", disagreement=0.0),
     PairArm("default: active pairs", "improved", "active"),
     PairArm("default: active pairs, 4 rounds", "improved", "active", rounds=4),
     PairArm("naive joint (level MSE + pair cross-entropy): active pairs, 4 rounds", "improved", "active",
@@ -153,6 +155,7 @@ PAIR_ARMS = (
     PairArm("ordinal (Chu & Ghahramani): active pairs, 4 rounds", "ordinal", "active", rounds=4),
     PairArm("joint: random pairs", "joint", "random"),
     PairArm("joint: active pairs, closest", "joint", "active", gap=0.0),
+    PairArm("joint: active pairs, members' disagreement off", "joint", "active", disagreement=0.0),
     PairArm("joint: active pairs", "joint", "active"),
     PairArm("joint: active pairs, 4 rounds", "joint", "active", rounds=4),
 )
@@ -194,7 +197,7 @@ def pair_run(spec: PairRun, arms: tuple[PairArm, ...] = PAIR_ARMS) -> dict:
                 new_p, new_q = random_p, random_q
             else:
                 rows = np.flatnonzero(free)
-                idx = rows[rank_pairs(m, pool[rows], n, trust_gap=arm.gap)]
+                idx = rows[rank_pairs(m, pool[rows], n, trust_gap=arm.gap, disagreement=arm.disagreement)]
                 free[idx.ravel()] = False
                 new_p, new_q = pool[idx[:, 0]], pool[idx[:, 1]]
             answers = np.concatenate([answers, op.prefer(new_p, new_q, answer_rng)])

@@ -1,4 +1,4 @@
-"""`trust-monitor train STORE... [--out MODEL] [--method improved|joint|ordinal|paper] [--holdout 0.2] [--seed S]
+"""`trust-monitor train STORE... [--out MODEL] [--method joint|improved|ordinal|paper] [--holdout 0.2] [--seed S]
 [--unit robot|team] [--force]`: an operator's answers -> a trust model file.
 
 Reads the ratings and preferences of one or more feedback stores (from `rate`, `live`, `study`; an
@@ -26,7 +26,7 @@ import numpy as np
 
 from bridge.commands import UsageError, command
 from trust_monitor.default_model import load_model
-from trust_monitor.model import DEFAULT_METHOD, PRESETS
+from trust_monitor.model import PRESETS, TEACHING_METHOD
 from trust_monitor.pool import UNITS
 from trust_monitor.training import (MIN_TRAIN_RATINGS, Evaluation, LabelError, evaluate, fit, needed_ratings,
                                     read_labels, split)
@@ -38,9 +38,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("stores", type=Path, nargs="+", metavar="STORE", help="feedback stores (.sqlite)")
     parser.add_argument("--out", type=Path, metavar="MODEL", help="model file (default: logs/model-<UTC time>.pt)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
-    parser.add_argument("--method", choices=sorted(PRESETS), default=DEFAULT_METHOD,
-                        help="improved (default), joint (the pairs in one likelihood with the ratings), ordinal, "
-                             "or paper (the paper's exact formulation)")
+    parser.add_argument("--method", choices=sorted(PRESETS), default=TEACHING_METHOD,
+                        help="joint (default: ratings and pairs in one likelihood), improved (pairs in an anchored "
+                             "second step), ordinal, or paper (the paper's exact formulation)")
     parser.add_argument("--holdout", type=float, default=0.2, metavar="SHARE",
                         help="share of each kind of answer held out to measure the model (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the split and the training (default 0)")

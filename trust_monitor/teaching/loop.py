@@ -37,7 +37,7 @@ from trust_monitor.active import rank_candidates, rank_pairs
 from trust_monitor.default_model import random_behaviour
 from trust_monitor.features import DEFAULT_FEATURES, ROBOT_SET, TEAM_SET, feature_box
 from trust_monitor.feedback import FeedbackStore, Preference, Rating, WindowRef
-from trust_monitor.model import STLModel
+from trust_monitor.model import TEACHING_METHOD, STLModel
 from trust_monitor.teaching.answerers import Question, Quit, Shown
 from trust_monitor.teaching.calibration import Calibration, nearest_window
 from trust_monitor.teaching.flights import TEAM_PARAM, FlownWindow, fly_study, trajectory
@@ -60,7 +60,7 @@ class StudyConfig:
     pair_share: float = 0.15
     random_share: float = 1 / 3  # of the training ratings, from random flights
     patience: int = 3  # active rounds without a better held-out accuracy before stopping
-    method: str = "improved"
+    method: str = TEACHING_METHOD
 
     def __post_init__(self) -> None:
         if self.unit not in ("robot", "team"):
