@@ -2,7 +2,7 @@
 
 Flies tasks in the bundled fake SITL (in-process, real MAVLink over loopback UDP, each flight
 recorded to MCAP under --out), with behaviour parameters set over MAVLink PARAM_SET; asks the operator
-to rate robots' windows (1-5) and to compare pairs; trains the two-step STL model; lets active
+to rate robots' windows (1-5) and to compare pairs; trains the STL model (`--method`); lets active
 learning propose feature targets, flies them (six vehicles: up to six targets a flight) through a
 parameter mapping calibrated from the flights so far; asks again, until --budget questions were
 asked (held-out ones included) or the held-out accuracy stops improving. Writes DIR/model.pt (for
@@ -29,6 +29,7 @@ from pathlib import Path
 import trust_monitor.views  # noqa: F401  (first: it silences Rerun's Rust-side log lines)
 from bridge.commands import UsageError, command
 from trust_monitor.default_model import load_model
+from trust_monitor.model import PRESETS, TEACHING_METHOD
 from trust_monitor.bench.runner import positive
 from trust_monitor.teaching.answerers import OperatorError, parse_operator
 from trust_monitor.teaching.flights import FlightError
@@ -58,6 +59,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="where the view of each question's flight goes (DIR/flights/flight-NNN.rrd): spawn "
                              "the viewer, serve it on loopback for a browser, save the .rrd files only, or off "
                              "(default: spawn with a display and the viewer, else save)")
+    parser.add_argument("--method", choices=sorted(PRESETS), default=TEACHING_METHOD,
+                        help="the model, as `train --method`: joint (default), improved, ordinal or paper")
     parser.add_argument("--seed", type=int, default=0, help="seed of flights, questions and training (default 0)")
     parser.add_argument("--speedup", type=float, default=100.0, help="simulation speed-up (default %(default)s)")
 
@@ -75,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     budget = args.budget or (QUICK["budget"] if args.quick else 60)
     try:
-        cfg = StudyConfig(unit=args.unit, budget=budget, seed=args.seed, speedup=args.speedup,
+        cfg = StudyConfig(unit=args.unit, budget=budget, seed=args.seed, speedup=args.speedup, method=args.method,
                           seconds=QUICK["seconds"] if args.quick else StudyConfig.seconds)
     except ValueError as err:
         raise UsageError(str(err)) from None
