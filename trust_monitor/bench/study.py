@@ -1,9 +1,11 @@
 """`trust-monitor bench study`: does the study loop need fewer labels, and do preference pairs count?
 
-**Labels** (flown). Random flights (the study's random behaviour: mostly tidy vehicles, a loose
-third) are flown once: a *pool* of recorded windows and, from other flights, a *test* set. For each
-simulated operator (the benchmark population) and seed, two arms, both scored on the test windows and
-on points uniform over the feature box, against the operator's noiseless (Bayes) level:
+**Labels** (flown). For each seed, random flights (the study's random behaviour: mostly tidy
+vehicles, a loose third) are flown once: a *pool* of recorded windows and, from other flights, a
+*test* set; every seed flies its own, because one flight is one cruise speed and a dozen flights
+decide much of what a test set asks. For each simulated operator (the benchmark population) and
+seed, two arms, both scored on that seed's test windows and on points uniform over the feature box,
+against the operator's noiseless (Bayes) level:
 
 - *study*: `teaching.loop.Study` itself, flying what it proposes (6 random-flight ratings, then rounds
   of 6 flown targets), no pairs, scored after every round;
@@ -39,7 +41,7 @@ from trust_monitor.bench.statistics import Estimate, PairedComparison
 
 HELP = "the study loop against rating random recorded windows; what preference pairs add"
 QUICK = {"operators": 3, "seeds": 1, "labels": 30, "pool_flights": 3, "test_flights": 2, "pair_seeds": 2}
-FULL = {"operators": 10, "seeds": 2, "labels": 60, "pool_flights": 12, "test_flights": 12, "pair_seeds": 5}
+FULL = {"operators": 10, "seeds": 4, "labels": 60, "pool_flights": 12, "test_flights": 12, "pair_seeds": 5}
 FIRST = 6  # the study arm's random-flight ratings before its first active round
 RANDOM_SIZES = (6, 12, 18, 24, 30, 36, 42, 48, 54, 60)
 FLIGHT_S, SPEEDUP = 100.0, 100.0
@@ -237,18 +239,23 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _labels(preset: dict, args, out: Path) -> list[str]:
-    n_flights = preset["pool_flights"] + preset["test_flights"]
+    seeds = [args.seed + s for s in range(preset["seeds"])]
+    n_flights = (preset["pool_flights"] + preset["test_flights"]) * len(seeds)
+    recorded = {}  # seed -> (pool, test)
     with tqdm(total=n_flights, desc="recorded flights", unit="flight", file=sys.stderr) as bar:
-        pool = fly_random(preset["pool_flights"], args.seed, out / "pool" / "flights", bar)
-        test = fly_random(preset["test_flights"], args.seed + 500, out / "test" / "flights", bar)
-    specs = [LabelRun(i, args.seed + s, preset["labels"], pool, test, out / f"study_op{i}_s{args.seed + s}")
-             for i in range(preset["operators"]) for s in range(preset["seeds"])]
+        for seed in seeds:
+            recorded[seed] = (fly_random(preset["pool_flights"], seed, out / f"pool_s{seed}" / "flights", bar),
+                              fly_random(preset["test_flights"], seed + 500, out / f"test_s{seed}" / "flights", bar))
+    specs = [LabelRun(i, seed, preset["labels"], *recorded[seed], out / f"study_op{i}_s{seed}")
+             for i in range(preset["operators"]) for seed in seeds]
     outs = run_all(specs, args.jobs, label_run)
+    sizes_of = lambda k: "/".join(str(len(recorded[s][k])) for s in seeds)  # noqa: E731
     lines = ["## Labels: the study loop against rating random recorded windows", "",
-             f"{preset['operators']} simulated operators × {preset['seeds']} seed(s); pool of {len(pool)} windows "
-             f"({preset['pool_flights']} flights), test {len(test)} windows ({preset['test_flights']} other flights) "
-             f"and {BOX_TEST} points uniform over the box; level accuracy (%) against the noiseless label, mean "
-             f"[95 % CI over operators].", "",
+             f"{preset['operators']} simulated operators × {len(seeds)} seed(s), each seed its own recorded "
+             f"flights: pools of {sizes_of(0)} windows ({preset['pool_flights']} flights), tests of "
+             f"{sizes_of(1)} windows ({preset['test_flights']} other flights), and {BOX_TEST} points uniform "
+             f"over the box; level accuracy (%) against the noiseless label, mean [95 % CI over operators, "
+             f"each operator's seeds averaged first].", "",
              "| labels | study, recorded test | random, recorded test | study, box test | random, box test |",
              "|---|---|---|---|---|"]
     table = {}
