@@ -84,7 +84,8 @@ def split(n: int, holdout: float, rng: np.random.Generator) -> tuple[np.ndarray,
 
 def fit(ratings: Sequence[Rating], preferences: Sequence[Preference], feature_set: FeatureSet,
         method: str = TEACHING_METHOD, seed: int = 0) -> STLModel:
-    """Task a on the ratings, then task b on the preferences (if any)."""
+    """Task a on the ratings, then the preferences (if any) as `method` takes them (joint: in one
+    likelihood with the ratings; improved, paper: the anchored task b)."""
     names = feature_set.features
     model = STLModel(method, seed=seed, feature_set=feature_set)
     model.fit_levels(model_psi([r.window for r in ratings], names), [r.level for r in ratings])
