@@ -140,12 +140,18 @@ def test_bad_options_are_refused(fitted):
         propose_queries(m, psi, HIGH, LOW, 3)
 
 
-def test_rank_pairs_picks_pairs_the_model_is_unsure_of():
-    rng = np.random.default_rng(3)
+def _pairing(seed: int, rated: int, model_seed: int):
+    """A model fitted to the easy operator's noiseless levels of `rated` random ψ, 200 more random ψ
+    to pair, and the generator that drew them."""
+    rng = np.random.default_rng(seed)
     low, high = feature_box()
-    psi = rng.uniform(low, high, (60, 3))
-    m = STLModel(seed=0, feature_set=TEAM_SET, band_members=0).fit_levels(psi, easy_operator().bayes_level(psi))
-    pool = rng.uniform(low, high, (200, 3))
+    psi = rng.uniform(low, high, (rated, 3))
+    m = STLModel(seed=model_seed, feature_set=TEAM_SET, band_members=0).fit_levels(psi, easy_operator().bayes_level(psi))
+    return m, rng.uniform(low, high, (200, 3)), rng
+
+
+def test_rank_pairs_picks_pairs_the_model_is_unsure_of():
+    m, pool, rng = _pairing(3, 60, 0)
     t = m.predict(pool)
     random_gap = np.abs(t[rng.integers(0, 200, 200)] - t[rng.integers(0, 200, 200)])
     z = to_box_unit(pool)
@@ -160,11 +166,7 @@ def test_rank_pairs_picks_pairs_the_model_is_unsure_of():
 
 
 def test_rank_pairs_prefers_pairs_the_members_disagree_about():
-    rng = np.random.default_rng(4)
-    low, high = feature_box()
-    psi = rng.uniform(low, high, (40, 3))
-    m = STLModel(seed=1, feature_set=TEAM_SET, band_members=0).fit_levels(psi, easy_operator().bayes_level(psi))
-    pool = rng.uniform(low, high, (200, 3))
+    m, pool, _ = _pairing(4, 40, 1)
     members = m.predict_members(pool)
     assert members.shape == (5, 200) and np.allclose(members.mean(axis=0), m.predict(pool))
 
