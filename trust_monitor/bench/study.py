@@ -249,7 +249,10 @@ def _labels(preset: dict, args, out: Path) -> list[str]:
     specs = [LabelRun(i, seed, preset["labels"], *recorded[seed], out / f"study_op{i}_s{seed}")
              for i in range(preset["operators"]) for seed in seeds]
     outs = run_all(specs, args.jobs, label_run)
-    sizes_of = lambda k: "/".join(str(len(recorded[s][k])) for s in seeds)  # noqa: E731
+
+    def sizes_of(part: int) -> str:  # 0: the pools, 1: the test sets
+        return "/".join(str(len(recorded[s][part])) for s in seeds)
+
     lines = ["## Labels: the study loop against rating random recorded windows", "",
              f"{preset['operators']} simulated operators × {len(seeds)} seed(s), each seed its own recorded "
              f"flights: pools of {sizes_of(0)} windows ({preset['pool_flights']} flights), tests of "
