@@ -108,7 +108,7 @@ def test_joint_likelihood_presets_learn_and_round_trip(tmp_path, method, data):
             cuts = m._net.thresholds().numpy()
         inside = LEVELS[(f[..., None] > cuts[:, None, :]).sum(-1)]  # (E, N) each member's level
         assert np.all(np.diff(cuts, axis=1) > 0)
-        assert np.array_equal(nearest_level(m._members(test, None)), inside)
+        assert np.array_equal(nearest_level(m.predict_members(test)), inside)
     m.save(tmp_path / "m.pt")
     back = STLModel.load(tmp_path / "m.pt")
     assert back.config == m.config and np.array_equal(back.predict(test), m.predict(test))

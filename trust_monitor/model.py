@@ -485,11 +485,6 @@ class STLModel:
         extra = None if self._band_net is None else self._band_net.evaluate(x).astype(float)
         return trust, extra
 
-    def _members(self, psi, feature_names) -> np.ndarray:
-        """(E, N) the trust of each member of the prediction."""
-        self._require_fitted()
-        return self._net.evaluate(self.scaling.scaled(self._check_psi(psi, feature_names))).astype(float)
-
     def _require_fitted(self, *, band: bool = False) -> None:
         if self._net is None:
             raise RuntimeError("the model is not fitted: call fit_levels first")
@@ -498,11 +493,12 @@ class STLModel:
 
     def predict(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) trust in [-1, 1] (the ensemble mean)."""
-        return self._members(psi, feature_names).mean(axis=0)
+        return self.predict_members(psi, feature_names=feature_names).mean(axis=0)
 
     def predict_members(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (E, N) each member's trust; their mean is :meth:`predict`."""
-        return self._members(psi, feature_names)
+        self._require_fitted()
+        return self._net.evaluate(self.scaling.scaled(self._check_psi(psi, feature_names))).astype(float)
 
     def predict_level(self, psi, *, feature_names: Sequence[str] | None = None) -> np.ndarray:
         """psi (N, F) -> (N,) the nearest trust level of the prediction."""
@@ -548,12 +544,12 @@ class STLModel:
         """psi (N, F) -> (N,) spread (std) of the prediction's members; 0 for a single network.
 
         Not calibrated (see :meth:`predict_band`); active learning ranks candidates by it."""
-        return self._members(psi, feature_names).std(axis=0)
+        return self.predict_members(psi, feature_names=feature_names).std(axis=0)
 
     def predict_with_uncertainty(self, psi, *, feature_names: Sequence[str] | None = None
                                  ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`predict` and :meth:`uncertainty` from one pass of the members: ((N,), (N,))."""
-        members = self._members(psi, feature_names)
+        members = self.predict_members(psi, feature_names=feature_names)
         return members.mean(axis=0), members.std(axis=0)
 
     def prefer_probability(self, psi_p, psi_q, *, feature_names: Sequence[str] | None = None) -> np.ndarray:

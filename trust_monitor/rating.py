@@ -134,7 +134,7 @@ class RatingSession:
         if members is None:
             later = [int(i) for i in order if int(i) in ok]
             return later[0] if later else ok[0]
-        return ok[int(np.argmin(pair_score(members[:, [first] * len(ok)], members[:, ok])))]
+        return ok[int(np.argmin(pair_score(members[:, [first]], members[:, ok])))]
 
     def _refresh_model(self) -> None:
         if self.fixed:

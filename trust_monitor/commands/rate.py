@@ -7,7 +7,8 @@ collects the windows of the robots flying the task (every 5th hop: neighbouring 
 score finds most worth it. Each question shows the robot, the window's times (from the log's start
 and as team time), its three features, the current model's trust and uncertainty band, and the time
 range to look at in Rerun (the `time` timeline, UTC). Every third question is a pair of windows
-whose predicted trust is close: which one do you trust more?
+worth comparing (`active.pair_score`: about 0.15 apart in predicted trust, about a level boundary,
+where the model's members disagree): which one do you trust more?
 
 Rerun (`--rerun`, as `live`: spawn the viewer with a display, else save; serve; off) shows each log
 asked about as `live` showed it (replayed through the monitor: the map, the 3-D team with trails

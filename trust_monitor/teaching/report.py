@@ -45,8 +45,8 @@ def markdown(result: StudyResult, command: str) -> str:
     skipped = asked.count - rated - pairs - sum(lv is not None for _, lv in asked.held_out)
     scores = held_out_scores(result)
     lines = ["# Study report", "", f"`{command}`", "",
-             f"Operator `{result.operator}`, unit `{cfg.unit}` (features {cfg.feature_set.id}), model `{cfg.method}`, budget "
-             f"{cfg.budget}, seed {cfg.seed}; {result.flights} flights of {cfg.seconds:g} s at {cfg.speedup:g}x; "
+             f"Operator `{result.operator}`, unit `{cfg.unit}` (features {cfg.feature_set.id}), model "
+             f"`{cfg.method}`, budget {cfg.budget}, seed {cfg.seed}; {result.flights} flights of {cfg.seconds:g} s at {cfg.speedup:g}x; "
              f"{result.wall_s:.0f} s. Stopped: {result.stopped}.", "",
              "## Labels used", "",
              f"{asked.count} questions: {rated} training ratings ({len(asked.generated)} of them on flown "
