@@ -2,6 +2,7 @@
 the bundled model, the escalation policy; and `live` / `replay` as a user runs them."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -164,6 +165,29 @@ def test_one_model_call_per_hop_and_non_finite_features_are_no_data(hops):
     rec = next(r for r in out[-1] if r.sysid == bad.sysid)
     assert rec.state == "no_data" and rec.trust is None and rec.upper is None
     assert len(calls) == 6 and calls[-1] == (len(ws) - 1) * 4  # the NaN row never reached the model
+
+
+def test_input_that_ends_inside_a_hop_gives_no_record_for_it_but_a_silence_is_no_data(hops):
+    """The end of a run or a log cuts each robot's last windows from its own samples: robots whose
+    samples stop a fraction of a hop short of the last window's end get no record for that hop, not a
+    featureless ``no_data``; a robot silent for seconds (not yet stale) is ``no_data``."""
+    run, windows = hops
+    t, ws = next((t, ws) for t, ws in reversed(windows) if len(ws) == 6)
+    robots = {w.sysid: dataclasses.replace(run.ingest.robots[w.sysid]) for w in ws}
+    for robot in robots.values():
+        robot.link = dataclasses.replace(robot.link, stale=False)
+        robot.team_time_s = t + 0.9  # the input ended 0.1 s before the next hop's end
+    silent = ws[-1].sysid
+    robots[silent].team_time_s = t - 5.0
+    out = {}
+    scorer = Scorer(load_model(), robots, lambda t_end, records: out.setdefault(t_end, records))
+    scorer.on_hop(t, ws)
+    robots[ws[0].sysid].team_time_s = t + 1.0  # only the first robot's samples reach the last hop
+    scorer.on_hop(t + 1.0, [dataclasses.replace(ws[0], t_start=ws[0].t_start + 1.0, t_end=t + 1.0)])
+    assert sorted(r.sysid for r in out[t]) == [1, 2, 3, 4, 5, 6]
+    last = {r.sysid: r.state for r in out[t + 1.0]}
+    assert set(last) == {ws[0].sysid, silent}  # the other four: no record for the hop
+    assert last[silent] == "no_data" and last[ws[0].sysid] != "no_data"
 
 
 def test_a_model_of_another_feature_set_is_refused():

@@ -28,7 +28,7 @@ class TrustMonitor:
     def __init__(self, model, ingest: Ingest, sinks: Sequence = (), policy: PolicyConfig = PolicyConfig(),
                  questions: QuestionConfig = QuestionConfig()):
         self.ingest = ingest
-        self.scorer = Scorer(model, ingest.robots, self._on_records)
+        self.scorer = Scorer(model, ingest.robots, self._on_records, hop_s=ingest.config.hop_s)
         self.policy = EscalationPolicy(policy)
         self.questions = QuestionPicker(model, questions)
         self.sinks = list(sinks)

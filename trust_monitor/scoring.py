@@ -6,7 +6,8 @@ An Ingest listener (`on_hop`). Per hop, for every robot the bridge knows:
   model was trained on, checked once); a row with a non-finite feature never reaches the model and is
   scored ``no_data``;
 - a robot without a window is ``stale`` if its link is, else ``no_data`` (not enough samples yet,
-  or a silence shorter than the stale time).
+  or a silence shorter than the stale time); none at all if its samples stop less than a hop short
+  of the hop's end (the input ended inside its hop: its records end at its last whole hop).
 
 The model is called **once per hop** on every finite row plus, for each row, one variant per feature
 with that feature moved to the hop's median over the flying robots: the variant that raises trust
@@ -122,9 +123,10 @@ class Scorer:
     on `feature_set` (refused at construction otherwise)."""
 
     def __init__(self, model, robots: dict, on_records: Callable[[float, list[TrustRecord]], None],
-                 feature_set: FeatureSet = ROBOT_SET, settle_s: float = 15.0):
+                 feature_set: FeatureSet = ROBOT_SET, settle_s: float = 15.0, hop_s: float = 1.0):
         model.check_feature_set(feature_set)
         self.model = model
+        self.hop_s = hop_s
         self.robots = robots
         self.on_records = on_records
         self.feature_set = feature_set
@@ -179,10 +181,8 @@ class Scorer:
                 records[w.sysid] = TrustRecord(trust=None, level=None, lower=None, upper=None,
                                                state="no_data", **common)
         for sysid, robot in self.robots.items():
-            # no window in this batch: stale or no data, unless the robot is stale but its samples
-            # reach the hop (its last windows come in a batch of their own)
             if sysid not in records and t_end > self._last_t.get(sysid, -np.inf) \
-                    and not (robot.link.stale and robot.team_time_s >= t_end):
+                    and not self._hop_pending(robot, t_end):
                 records[sysid] = TrustRecord(
                     t=t_end, sysid=sysid, trust=None, level=None, lower=None, upper=None, features={},
                     state="stale" if robot.link.stale else "no_data", model=self.model_id,
@@ -191,6 +191,14 @@ class Scorer:
         for sysid in records:
             self._last_t[sysid] = t_end
         return [records[s] for s in sorted(records)]
+
+    def _hop_pending(self, robot, t_end: float) -> bool:
+        """A robot without a window in this hop's batch that still gets no record for it: a stale
+        robot whose samples reach the hop (its last windows come in a batch of their own), or one whose
+        samples stop less than a hop short of it (the input ended inside its hop: a run stopped, a log
+        ended; in sync, the windower never cuts a hop a live robot has not reached)."""
+        behind = t_end - robot.team_time_s
+        return behind <= 0 if robot.link.stale else 0 < behind < self.hop_s
 
     def _predict(self, clipped: np.ndarray, states: list[str]):
         """clipped (N, F) finite rows in the box -> trust, lower, upper (N,) and each row's driver,
