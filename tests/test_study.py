@@ -104,6 +104,10 @@ def questions(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "questions.jsonl").read_text().splitlines()]
 
 
+def flown_targets(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "targets.jsonl").read_text().splitlines()]
+
+
 def beats_untrained(out: Path, psi: np.ndarray, truth: np.ndarray) -> None:
     """The study's model against untrained ones on held-out windows, `truth` the operator's levels:
     at least twice as accurate as chance, at least as accurate as the best constant (the training
@@ -154,7 +158,7 @@ def test_sim_study_flies_through_mavlink_and_mcap_and_spends_its_budget(sim_stud
     asked = questions(sim_study)
     assert len(asked) == BUDGET
     assert Counter(q["role"] for q in asked)["held_out"] >= 3
-    assert any(q.get("target") for q in asked) and any(q["kind"] == "prefer" for q in asked)
+    assert len(flown_targets(sim_study)) >= 6 and any(q["kind"] == "prefer" for q in asked)
     with FeedbackStore(sim_study / "feedback.sqlite") as store:
         ratings, prefs = store.ratings(), store.preferences()
         assert len(ratings) + len(prefs) == BUDGET  # the simulated operator skips nothing
@@ -200,7 +204,7 @@ def assert_view_marks_every_question(out: Path, min_hops: int) -> dict[Path, Rrd
             mine = [(r, a, b) for src, r, a, b in windows if src == source]
             if len(mine) == len(windows):
                 assert_marked(files[path], number, kind, mine, range(1, 7))
-    assert {p.with_suffix(".mcap") for p in files} == set((out / "flights").glob("flight-*.mcap"))
+    assert set(files) == set((out / "flights").glob("flight-*.rrd"))  # a view for each flight asked about
     for path, rrd in files.items():
         assert rrd.blueprints == 1 + per_file[path], path  # live's layout, then one focus per question
     return files
@@ -255,14 +259,26 @@ def test_py_operator_study_model_beats_an_untrained_one(py_study, fresh_windows)
 
 @pytest.mark.parametrize("out", ["sim_study", "py_study"])
 def test_flown_targets_land_within_the_stated_tolerance(out, request):
-    flown = [q for q in questions(request.getfixturevalue(out)) if q.get("target")]
+    folder = request.getfixturevalue(out)
+    flown = flown_targets(folder)
     assert len(flown) >= 6
-    with FeedbackStore(request.getfixturevalue(out) / "feedback.sqlite") as store:
-        realised = {(r.window.source, r.window.robot, r.window.t_start): r.window.features for r in store.ratings()}
     for name, tolerance in TOLERANCE.items():
-        errors = np.array([abs(realised[(q["source"], q["robot"], q["t_start"])][name] - q["target"][name])
-                           for q in flown])
+        errors = np.array([abs(t["realised"][name] - t["target"][name]) for t in flown])
         assert np.mean(errors <= tolerance) >= 0.8, (name, np.round(errors, 2))
+
+
+@pytest.mark.parametrize("out", ["sim_study", "py_study"])
+def test_active_questions_are_flown_windows_that_overlap_no_other_question(out, request):
+    """An active round asks about the windows worth asking among all flown so far: each is a window
+    of a study flight, and no two rated windows of one robot and flight overlap (a held-out window's
+    neighbour would leak into the held-out accuracy)."""
+    folder = request.getfixturevalue(out)
+    rated = [q for q in questions(folder) if q["kind"] == "rate"]
+    seen: dict[tuple[str, int], list[float]] = {}
+    for q in rated:
+        starts = seen.setdefault((q["source"], q["robot"]), [])
+        assert all(abs(q["t_start"] - t) >= 10.0 - 0.5 for t in starts), q
+        starts.append(q["t_start"])
 
 
 def test_calibration_is_monotone_and_inverts():

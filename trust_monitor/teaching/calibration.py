@@ -11,8 +11,13 @@ assumed about the simulator's own mapping: the curve is refitted from
 every flight so far, and it absorbs what a table would miss (per-vehicle coupling through the robust
 team reference, corners and stops in the route, the wander's share of the speed).
 
+The formation and heading curves depend on the speed the team flies at (at 12 m/s a tidy vehicle
+cannot hold a formation error under about 2.6 m, and a heading sway shows less than at 5 m/s), so
+for a target those two are fitted again from the robots flown within ±LOCAL_SPEED of its speed,
+when at least MIN_POINTS were; the speed curve and the fallback use every robot.
+
 Inverting a curve gives the parameter whose median realised feature is the target; the window of
-the flight that lands nearest the target is then the one asked about (`nearest_window`).
+the flight nearest the target is what the report compares with it (`nearest_window`).
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ from trust_monitor.features import DEFAULT_FEATURES, feature_box, to_box_unit
 from trust_monitor.teaching.flights import PARAMS, FlownWindow
 
 MIN_POINTS = 3
+LOCAL_SPEED = 1.5  # m/s: robots flown this close to a target's speed fit its formation and heading curves
 
 
 def isotonic(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -77,8 +83,14 @@ class Curve:
 class Calibration:
     """The three curves, fitted from flown windows."""
 
-    curves: tuple[Curve, ...]  # in DEFAULT_FEATURES order
-    points: int  # (flight, robot) medians the fit saw
+    curves: tuple[Curve, ...]  # in DEFAULT_FEATURES order, fitted from every robot
+    p: np.ndarray  # (G, F) each flown robot's parameters, PARAMS order
+    f: np.ndarray  # (G, F) its median realised features
+
+    @property
+    def points(self) -> int:
+        """(flight, robot) medians the fit saw."""
+        return len(self.p)
 
     @classmethod
     def fit(cls, windows: list[FlownWindow]) -> "Calibration":
@@ -90,12 +102,14 @@ class Calibration:
             raise ValueError(f"calibration needs windows of at least {MIN_POINTS} flown robots, got {len(groups)}")
         p = np.array([[g[0].params[n] for n in PARAMS] for g in groups.values()])
         f = np.array([np.median([w.psi for w in g], axis=0) for g in groups.values()])
-        low, _ = feature_box(DEFAULT_FEATURES)
-        return cls(tuple(Curve.fit(name, p[:, j], f[:, j], low[j]) for j, name in enumerate(PARAMS)), len(groups))
+        return cls(_curves(p, f), p, f)
 
-    def parameters(self, target: np.ndarray) -> dict[str, float]:
-        """target ψ (F,) -> {parameter name: value}."""
-        return {c.param: float(c.parameter(t)) for c, t in zip(self.curves, target)}
+    def parameters(self, target: np.ndarray, speed: float | None = None) -> dict[str, float]:
+        """target ψ (F,) -> {parameter name: value}, the formation and heading ones for flying at
+        `speed` (m/s, default the target's own)."""
+        near = np.abs(self.f[:, 0] - (target[0] if speed is None else speed)) <= LOCAL_SPEED
+        curves = self.curves if near.sum() < MIN_POINTS else (self.curves[0], *_curves(self.p[near], self.f[near])[1:])
+        return {c.param: float(c.parameter(t)) for c, t in zip(curves, target)}
 
     def describe(self) -> list[str]:
         """One line per curve: a few (parameter → realised) points."""
@@ -106,6 +120,12 @@ class Calibration:
             pts = ", ".join(f"{p:g} → {v:.2f}" for p, v in zip(probe, c.realised(probe)))
             lines.append(f"{name} ← {c.param}: {pts}")
         return lines
+
+
+def _curves(p: np.ndarray, f: np.ndarray) -> tuple[Curve, ...]:
+    """One curve per feature through the robots' (parameters (G, F), realised features (G, F))."""
+    low, _ = feature_box(DEFAULT_FEATURES)
+    return tuple(Curve.fit(name, p[:, j], f[:, j], low[j]) for j, name in enumerate(PARAMS))
 
 
 def nearest_window(windows: list[FlownWindow], target: np.ndarray) -> FlownWindow:

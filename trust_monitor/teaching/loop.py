@@ -1,9 +1,10 @@
 """The study: fly, ask, train, propose, fly what was proposed, ask again, until the budget is spent.
 
-1. Random flights: every vehicle gets random behaviour parameters (one cruise speed for the team,
-   its own formation looseness and heading sway), set over MAVLink. Their windows are what a recorded
-   flight offers: the held-out questions and the first training ratings come from them, and they are
-   the first data of the calibration.
+1. Random flights (at least `RANDOM_FLIGHTS`, at cruise speeds stratified over the range: a flight
+   costs time, not labels): every vehicle gets random behaviour parameters (one cruise speed for the
+   team, its own formation looseness and heading sway), set over MAVLink. Their windows are what a
+   recorded flight offers: the held-out questions and the first training ratings come from them, and
+   they are the first data of the calibration and the first pool.
 2. Held-out ratings (a share of the budget) are asked first and never trained on: the accuracy the
    study reports and stops on.
 3. Active rounds: the model (task a on the ratings, task b on the pairs) proposes the next targets
@@ -12,13 +13,19 @@
    cruise speed (a vehicle slower than its team falls behind), so a flight's targets share one
    speed: the first target is chosen among all candidates, the others in a slab of ±SPEED_SLAB
    about its speed. The calibration (refitted from every flight so far) turns each target into
-   parameters; the window of that vehicle nearest the target is the question. Pairs are asked in
-   each round between rated windows whose order the model is least sure of (`active.rank_pairs`).
+   parameters, and how far each vehicle's nearest window lands from its target is recorded
+   (`targets.jsonl`, the report). The round's questions are then the windows worth asking about
+   among **every window flown so far** (`rank_candidates` again, over the pool; windows that overlap
+   an asked one of the same robot are left out): the targets steer where the flights go, the pool
+   score picks what to ask, so a question is always a window that was really flown, and a target a
+   flight missed costs no label. (Asking each target's nearest window instead did as well over the
+   box but 5 points worse on recorded windows, on seeds the benchmark does not use.) Pairs are asked
+   in each round between rated windows whose order the model is least sure of (`active.rank_pairs`).
 4. Stop when the budget is spent (every question counts, skipped and held-out ones included) or when
    the held-out accuracy has not improved for `patience` rounds.
 
 ``unit="team"`` is the paper's protocol: a flight is one team trajectory (every vehicle the same
-parameters), rated as one team ψ (TEAM_SET).
+parameters), rated as one team ψ (TEAM_SET); an active round asks about the trajectory it flew.
 """
 from __future__ import annotations
 
@@ -46,6 +53,7 @@ from trust_monitor.views.flights import Window, where_line
 SPEED_SLAB = 0.75  # m/s either side of a flight's first target speed
 CANDIDATES, JITTER = 4096, 0.15  # active targets: flown windows moved by N(0, JITTER) box units
 WINDOWS_PER_ROBOT = 2  # random flights: rated windows per robot and flight (non-overlapping)
+RANDOM_FLIGHTS = 3  # at least, before the first question
 
 
 @dataclass(frozen=True)
@@ -89,7 +97,7 @@ class Asked:
     ratings: list[tuple[FlownWindow, float | None]] = field(default_factory=list)  # training
     pairs: list[tuple[FlownWindow, FlownWindow, bool | None]] = field(default_factory=list)
     targets: list[tuple[np.ndarray, FlownWindow]] = field(default_factory=list)  # (target, realised)
-    generated: list[FlownWindow] = field(default_factory=list)  # rated windows that realise a target
+    generated: list[FlownWindow] = field(default_factory=list)  # rated windows of flights flown for targets
     rounds: list[dict] = field(default_factory=list)
 
     @property
@@ -130,10 +138,11 @@ class Study:
         self.calibration: Calibration | None = None
         self.rng = np.random.default_rng([config.seed, 9])
         self._log = (out / "questions.jsonl").open("a")
+        self._targets_log = (out / "targets.jsonl").open("a")
+        self._active_flights: set[int] = set()
         held, pairs, first, active = config.split()
         per_flight = config.vehicles if config.unit == "robot" else 1
-        per_random = config.vehicles * WINDOWS_PER_ROBOT if config.unit == "robot" else 1
-        expected = math.ceil((held + first) / per_random) + math.ceil(active / per_flight)
+        expected = self._random_flights(held + first) + math.ceil(active / per_flight)
         self.bar = tqdm(total=expected, desc="flights", unit="flight", file=sys.stderr, disable=not progress)
 
     # ------------------------------------------------------------ the loop
@@ -180,6 +189,7 @@ class Study:
         finally:
             self.bar.close()
             self._log.close()
+            self._targets_log.close()
         if self.model is not None:
             self.model.save(self.out / "model.pt")
         generated = {id(w) for w in self.asked.generated}
@@ -209,14 +219,18 @@ class Study:
         return {s: {TEAM_PARAM: speed, **(same if self.cfg.unit == "team" else random_behaviour(self.rng))}
                 for s in range(1, self.cfg.vehicles + 1)}
 
+    def _random_flights(self, n: int) -> int:
+        """How many random flights give n windows (or trajectories) to rate."""
+        per_flight = 1 if self.cfg.unit == "team" else self.cfg.vehicles * WINDOWS_PER_ROBOT
+        return max(RANDOM_FLIGHTS, math.ceil(n / per_flight))
+
     def _random_windows(self, n: int) -> list[FlownWindow]:
         """n rated-to-be windows (or trajectories) from random flights, in random order."""
         picked: list[FlownWindow] = []
-        per_flight = 1 if self.cfg.unit == "team" else self.cfg.vehicles * WINDOWS_PER_ROBOT
-        flights = math.ceil(n / per_flight)
+        flights = self._random_flights(n)
         strata = self.rng.permutation(flights)
         k = 0
-        while len(picked) < n:
+        while len(picked) < n or k < flights:
             windows = self._fly(self._random_params(int(strata[k % flights]), flights))
             k += 1
             if self.cfg.unit == "team":
@@ -241,23 +255,52 @@ class Study:
 
     def _active_round(self, n: int) -> None:
         targets = self._targets(n)
+        self._active_flights.add(self.flights)
         if self.cfg.unit == "team":
             p = self.calibration.parameters(targets[0])
             windows = self._fly({s: dict(p) for s in range(1, self.cfg.vehicles + 1)})
             realised = [trajectory(windows)]
         else:
-            speed = self.calibration.parameters(np.array([np.median(targets[:, 0]), 0, 0]))[TEAM_PARAM]
+            at = float(np.median(targets[:, 0]))  # the team's speed
+            speed = self.calibration.parameters(np.array([at, 0, 0]))[TEAM_PARAM]
             params = {}
             for s in range(1, self.cfg.vehicles + 1):
-                p = self.calibration.parameters(targets[(s - 1) % n])
+                p = self.calibration.parameters(targets[(s - 1) % n], speed=at)
                 params[s] = {TEAM_PARAM: speed, "TM_FORM_ERR": p["TM_FORM_ERR"], "TM_HDG_JIT": p["TM_HDG_JIT"]}
             windows = self._fly(params)
             realised = [nearest_window([w for w in windows if w.robot == s], t) for s, t in
                         zip(range(1, n + 1), targets)]
         for t, w in zip(targets, realised):
             self.asked.targets.append((t, w))
-            self.asked.generated.append(w)
-            self.asked.ratings.append((w, self._rate(w, "train", target=t)))
+            self._targets_log.write(json.dumps({
+                "flight": w.flight, "source": w.source, "robot": w.robot, "t_start": w.t_start,
+                "target": dict(zip(DEFAULT_FEATURES, map(float, t))), "realised": w.features(),
+                "params": w.params}) + "\n")
+        self._targets_log.flush()
+        if self.cfg.unit == "team":
+            self.asked.generated.append(realised[0])
+            self.asked.ratings.append((realised[0], self._rate(realised[0], "train", target=targets[0])))
+            return
+        for w in self._pool_questions(n):
+            if w.flight in self._active_flights:
+                self.asked.generated.append(w)
+            self.asked.ratings.append((w, self._rate(w, "train")))
+
+    def _pool_questions(self, n: int) -> list[FlownWindow]:
+        """The n robot windows flown so far worth asking about (`rank_candidates`), leaving out any
+        that overlaps an asked window (held out or training) of the same robot and flight."""
+        def apart(w: FlownWindow, asked: list[FlownWindow]) -> bool:
+            return all(a.flight != w.flight or a.robot != w.robot or abs(a.t_start - w.t_start) >= w.t_end - w.t_start
+                       for a in asked)
+
+        pool = [w for w in self.windows if apart(w, [a for a, _ in self.asked.held_out + self.asked.ratings])]
+        labelled, picked = self._training_arrays()[0], []
+        while pool and len(picked) < n:  # one at a time: the next must not overlap this one either
+            w = pool[int(rank_candidates(self.model, np.array([x.psi for x in pool]), labelled, 1)[0])]
+            picked.append(w)
+            labelled = np.vstack([labelled, w.psi])
+            pool = [x for x in pool if apart(x, [w])]
+        return picked
 
     def _targets(self, n: int) -> np.ndarray:
         """(n, F) targets for one flight: the first among all candidates, the rest at its speed.
@@ -271,6 +314,8 @@ class Study:
         rng = np.random.default_rng([self.cfg.seed, self.flights, 5])
         flown = np.array([w.psi for w in self.windows])
         noise = rng.normal(0.0, JITTER, (CANDIDATES, len(low))) * (high - low) / 2
+        # no faster or slower than flown: the calibration knows formation and heading only at speeds flown
+        low[0], high[0] = max(low[0], flown[:, 0].min()), min(high[0], flown[:, 0].max())
         candidates = np.clip(flown[rng.integers(0, len(flown), CANDIDATES)] + noise, low, high)
         first = candidates[rank_candidates(self.model, candidates, labelled, 1)]
         if n == 1:
