@@ -21,9 +21,9 @@ from trust_monitor.feedback import FeedbackStore
 from trust_monitor.model import STLModel
 from trust_monitor.operators import reference_operator
 from trust_monitor.teaching.answerers import Question, Quit, Shown, TerminalAnswerer
-from trust_monitor.teaching.calibration import Curve, isotonic
+from trust_monitor.teaching.calibration import Calibration, Curve, isotonic
 from trust_monitor.pool import collect
-from trust_monitor.teaching.flights import fly_study
+from trust_monitor.teaching.flights import FlownWindow, fly_study
 from rrd_marks import Rrd, assert_flight_shown, assert_marked
 
 BUDGET = 30  # --quick
@@ -290,6 +290,25 @@ def test_calibration_is_monotone_and_inverts():
     assert curve.knots_p[0] == 0 and curve.knots_p[-1] == 15 and curve.realised(0.0) == 0.0
     for target in (0.5, 3.0, 9.0, 11.0):
         assert curve.realised(curve.parameter(target)) == pytest.approx(target, abs=1e-6)
+
+
+def test_calibration_fits_formation_and_heading_near_the_teams_speed():
+    """Two flights: at 3 m/s formation error follows TM_FORM_ERR from 0.5 m; at 12 m/s it cannot go
+    under 2.6 m. A tight target at 12 m/s needs a smaller parameter than the same target at 3 m/s
+    (the all-speeds curve would give one answer for both)."""
+    windows = []
+    for flight, (speed, floor) in enumerate([(3.0, 0.5), (12.0, 2.6)]):
+        for robot, form in enumerate([0.0, 1.0, 2.0, 4.0, 8.0, 12.0], 1):
+            psi = np.array([speed, max(floor, form), 0.1 * robot])
+            windows.append(FlownWindow(f"flights/flight-{flight:03d}.mcap", flight, robot, 0.0, 10.0, psi,
+                                       {"TM_CRUISE_SPD": speed, "TM_FORM_ERR": form, "TM_HDG_JIT": 0.1 * robot}))
+    cal = Calibration.fit(windows)
+    slow = cal.parameters(np.array([3.0, 3.0, 0.2]))["TM_FORM_ERR"]
+    fast = cal.parameters(np.array([12.0, 3.0, 0.2]))["TM_FORM_ERR"]
+    assert slow == pytest.approx(3.0, abs=1e-6)
+    # at 12 m/s the parameters 0, 1 and 2 all give the floor (pooled at 1), 4 gives 4
+    assert fast == pytest.approx(1.0 + 3.0 * 0.4 / 1.4, abs=1e-6)
+    assert cal.parameters(np.array([3.0, 3.0, 0.2]), speed=12.0)["TM_FORM_ERR"] == pytest.approx(fast)
 
 
 def test_terminal_answerer_takes_keys_skips_and_quits():

@@ -18,9 +18,11 @@
    among **every window flown so far** (`rank_candidates` again, over the pool; windows that overlap
    an asked one of the same robot are left out): the targets steer where the flights go, the pool
    score picks what to ask, so a question is always a window that was really flown, and a target a
-   flight missed costs no label. (Asking each target's nearest window instead did as well over the
-   box but 5 points worse on recorded windows, on seeds the benchmark does not use.) Pairs are asked
-   in each round between rated windows whose order the model is least sure of (`active.rank_pairs`).
+   flight missed costs no label. (On seeds the benchmark does not use, 10 simulated operators, 30
+   labels: asking each target's nearest window instead was 5 points less accurate on recorded
+   windows; one random flight instead of three, 1 point on recorded windows and 4 over the box.)
+   Pairs are asked in each round between rated windows whose order the model is least sure of
+   (`active.rank_pairs`).
 4. Stop when the budget is spent (every question counts, skipped and held-out ones included) or when
    the held-out accuracy has not improved for `patience` rounds.
 

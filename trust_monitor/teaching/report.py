@@ -49,8 +49,8 @@ def markdown(result: StudyResult, command: str) -> str:
              f"`{cfg.method}`, budget {cfg.budget}, seed {cfg.seed}; {result.flights} flights of {cfg.seconds:g} s at {cfg.speedup:g}x; "
              f"{result.wall_s:.0f} s. Stopped: {result.stopped}.", "",
              "## Labels used", "",
-             f"{asked.count} questions: {rated} training ratings ({len(asked.generated)} of them on flown "
-             f"targets), {pairs} preference pairs, {sum(lv is not None for _, lv in asked.held_out)} held-out "
+             f"{asked.count} questions: {rated} training ratings ({len(asked.generated)} of them of flights "
+             f"flown for targets), {pairs} preference pairs, {sum(lv is not None for _, lv in asked.held_out)} held-out "
              f"ratings (never trained on), {skipped} skipped.", "",
              "## Accuracy on the held-out answers", ""]
     if scores["model"] is None:
@@ -101,7 +101,7 @@ def _generated_analysis(result: StudyResult) -> list[str]:
     rng = np.random.default_rng(result.config.seed)
     lines = [f"2-D Kolmogorov–Smirnov test against the uniform feature box (Monte-Carlo p, "
              f"{KS_SIMULATIONS} simulations): {len(raw)} raw windows (from random flights) and raw + "
-             f"{len(gen)} generated (flown targets).", "",
+             f"{len(gen)} generated (of flights flown for targets).", "",
              "| sample | " + " | ".join(f"{DEFAULT_FEATURES[a]} × {DEFAULT_FEATURES[b]}" for a, b in _PAIRS) + " |",
              "|---|---|---|---|"]
     for name, pts in (("raw", raw), ("raw + generated", np.vstack([raw, gen]))):
