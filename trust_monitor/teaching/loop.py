@@ -14,13 +14,14 @@
    speed: the first target is chosen among all candidates, the others in a slab of ±SPEED_SLAB
    about its speed. The calibration (refitted from every flight so far) turns each target into
    parameters, and how far each vehicle's nearest window lands from its target is recorded
-   (`targets.jsonl`, the report). The round's questions are then the windows worth asking about
-   among **every window flown so far** (`rank_candidates` again, over the pool; windows that overlap
-   an asked one of the same robot are left out): the targets steer where the flights go, the pool
-   score picks what to ask, so a question is always a window that was really flown, and a target a
-   flight missed costs no label. (On seeds the benchmark does not use, 10 simulated operators, 30
-   labels: asking each target's nearest window instead was 5 points less accurate on recorded
-   windows; one random flight instead of three, 1 point on recorded windows and 4 over the box.)
+   (`targets.jsonl`, the report). Half the round's questions (`POOL_SHARE`) are the nearest windows
+   of its first targets; the other half are the windows worth asking about among **every window
+   flown so far** (`rank_candidates` again, over that pool; windows that overlap an asked one of the
+   same robot are left out). Asking only the targets' windows left the recorded distribution short
+   (5 points less accurate on recorded windows, on seeds the benchmark does not use); asking only
+   the pool's went to its sparse tails, messy windows a rule-like operator rates all alike, and left
+   the dense tidy region short (the py-operator test's model: 26-70 % on fresh windows over seeds
+   1-4, against 49-72 % half and half).
    Pairs are asked in each round between rated windows whose order the model is least sure of
    (`active.rank_pairs`).
 4. Stop when the budget is spent (every question counts, skipped and held-out ones included) or when
@@ -56,6 +57,7 @@ SPEED_SLAB = 0.75  # m/s either side of a flight's first target speed
 CANDIDATES, JITTER = 4096, 0.15  # active targets: flown windows moved by N(0, JITTER) box units
 WINDOWS_PER_ROBOT = 2  # random flights: rated windows per robot and flight (non-overlapping)
 RANDOM_FLIGHTS = 3  # at least, before the first question
+POOL_SHARE = 0.5  # of an active round's questions, the pool's best; the rest its first targets' nearest windows
 
 
 @dataclass(frozen=True)
@@ -283,7 +285,11 @@ class Study:
             self.asked.generated.append(realised[0])
             self.asked.ratings.append((realised[0], self._rate(realised[0], "train", target=targets[0])))
             return
-        for w in self._pool_questions(n):
+        from_pool = round(POOL_SHARE * n)
+        for t, w in list(zip(targets, realised))[: n - from_pool]:
+            self.asked.generated.append(w)
+            self.asked.ratings.append((w, self._rate(w, "train", target=t)))
+        for w in self._pool_questions(from_pool):
             if w.flight in self._active_flights:
                 self.asked.generated.append(w)
             self.asked.ratings.append((w, self._rate(w, "train")))
