@@ -269,9 +269,10 @@ def test_flown_targets_land_within_the_stated_tolerance(out, request):
 
 @pytest.mark.parametrize("out", ["sim_study", "py_study"])
 def test_active_questions_are_flown_windows_that_overlap_no_other_question(out, request):
-    """An active round asks about the windows worth asking among all flown so far: each is a window
-    of a study flight, and no two rated windows of one robot and flight overlap (a held-out window's
-    neighbour would leak into the held-out accuracy)."""
+    """Half of an active round's questions are the windows worth asking among all flown so far, the
+    others its targets' nearest windows: no two rated windows of one robot and flight overlap (a
+    held-out window's neighbour would leak into the held-out accuracy), and the targets' windows
+    asked about are the ones `targets.jsonl` names."""
     folder = request.getfixturevalue(out)
     rated = [q for q in questions(folder) if q["kind"] == "rate"]
     seen: dict[tuple[str, int], list[float]] = {}
@@ -279,6 +280,9 @@ def test_active_questions_are_flown_windows_that_overlap_no_other_question(out, 
         starts = seen.setdefault((q["source"], q["robot"]), [])
         assert all(abs(q["t_start"] - t) >= 10.0 - 0.5 for t in starts), q
         starts.append(q["t_start"])
+    realised = {(t["source"], t["robot"], t["t_start"]): t["target"] for t in flown_targets(folder)}
+    with_target = [q for q in rated if q.get("target")]
+    assert with_target and all(realised[(q["source"], q["robot"], q["t_start"])] == q["target"] for q in with_target)
 
 
 def test_calibration_is_monotone_and_inverts():
