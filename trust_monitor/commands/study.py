@@ -4,9 +4,10 @@ Flies tasks in the bundled fake SITL (in-process, real MAVLink over loopback UDP
 recorded to MCAP under --out), with behaviour parameters set over MAVLink PARAM_SET; asks the operator
 to rate robots' windows (1-5) and to compare pairs; trains the STL model (`--method`); lets active
 learning propose feature targets, flies them (six vehicles: up to six targets a flight) through a
-parameter mapping calibrated from the flights so far; asks again about the windows worth asking
-among all flown so far, until --budget questions were asked (held-out ones included) or the held-out
-accuracy stops improving. Writes DIR/model.pt (for `live --model` and `replay --model`),
+parameter mapping calibrated from the flights so far; asks again (half the questions about the
+windows nearest the targets, half about the windows worth asking most among all flown so far),
+until --budget questions were asked (held-out ones included) or the held-out accuracy stops
+improving. Writes DIR/model.pt (for `live --model` and `replay --model`),
 DIR/feedback.sqlite, DIR/questions.jsonl (every question), DIR/targets.jsonl (every flown target
 and where it landed) and DIR/report.md.
 
