@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.ingest import IngestConfig
 from bridge.window import Window
 from trust_monitor.features import ROBOT_SET, FeatureSet, feature_box, hop_features
 from trust_monitor.levels import nearest_level
@@ -123,7 +124,8 @@ class Scorer:
     on `feature_set` (refused at construction otherwise)."""
 
     def __init__(self, model, robots: dict, on_records: Callable[[float, list[TrustRecord]], None],
-                 feature_set: FeatureSet = ROBOT_SET, settle_s: float = 15.0, hop_s: float = 1.0):
+                 feature_set: FeatureSet = ROBOT_SET, settle_s: float = 15.0,
+                 hop_s: float = IngestConfig.hop_s):
         model.check_feature_set(feature_set)
         self.model = model
         self.hop_s = hop_s

@@ -8,8 +8,8 @@ seed, two arms, both scored on that seed's test windows and on points uniform ov
 against the operator's noiseless (Bayes) level:
 
 - *study*: `teaching.loop.Study` itself, flying what it proposes (6 ratings of windows of three random
-  flights, then rounds that fly 6 targets and ask about 6 windows of all flown so far), no pairs,
-  scored after every round;
+  flights, then rounds that fly 6 targets and ask about 3 of their nearest windows and the 3 windows
+  worth asking most among all flown so far), no pairs, scored after every round;
 - *random*: the same operator rates n random windows of the pool.
 
 Runs of one operator are not independent, so each operator's runs are averaged first and the

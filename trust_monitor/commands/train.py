@@ -8,8 +8,8 @@ preferences in one likelihood, or with improved / paper the anchored task b on t
 skipped with a note if there are none) and prints a report: how many labels of each kind were used
 and held out, the held-out level accuracy and preference accuracy (beside the bundled model's on the
 same answers, for the robot unit), how often a held-out rated level lies inside the model's
-uncertainty band and how wide the band is, and the model's id. The model saved is the one measured (trained without the held-out
-answers); `--holdout 0` trains on everything and measures nothing.
+uncertainty band and how wide the band is, and the model's id. The model saved is the one measured
+(trained without the held-out answers); `--holdout 0` trains on everything and measures nothing.
 
 `--unit robot` (default) trains on per-robot windows (feature set robot-relative/1), `--unit team`
 on team ψ (team/1); records of the other unit are left out and counted. A store whose windows carry

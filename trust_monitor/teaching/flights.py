@@ -22,6 +22,11 @@ TEAM_PARAM = "TM_CRUISE_SPD"  # one value for the whole team: a slower vehicle f
 PARAMS_TOPIC = "/study/params"
 
 
+def named(psi: np.ndarray) -> dict[str, float]:
+    """ψ (F,) in DEFAULT_FEATURES order -> {feature name: value}."""
+    return {n: float(v) for n, v in zip(DEFAULT_FEATURES, psi)}
+
+
 @dataclass(frozen=True)
 class FlownWindow:
     """One robot's settled window of a study flight (robot 0: the team's whole trajectory)."""
@@ -35,7 +40,7 @@ class FlownWindow:
     params: dict[str, float] = field(default_factory=dict)  # the robot's behaviour parameters, as echoed
 
     def features(self) -> dict[str, float]:
-        return {n: float(v) for n, v in zip(DEFAULT_FEATURES, self.psi)}
+        return named(self.psi)
 
 
 class FlightError(RuntimeError):

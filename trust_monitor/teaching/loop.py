@@ -50,7 +50,7 @@ from trust_monitor.feedback import FeedbackStore, Preference, Rating, WindowRef
 from trust_monitor.model import TEACHING_METHOD, STLModel
 from trust_monitor.teaching.answerers import Question, Quit, Shown
 from trust_monitor.teaching.calibration import Calibration, nearest_window
-from trust_monitor.teaching.flights import TEAM_PARAM, FlownWindow, fly_study, trajectory
+from trust_monitor.teaching.flights import TEAM_PARAM, FlownWindow, fly_study, named, trajectory
 from trust_monitor.views.flights import Window, where_line
 
 SPEED_SLAB = 0.75  # m/s either side of a flight's first target speed
@@ -276,11 +276,8 @@ class Study:
                         zip(range(1, n + 1), targets)]
         for t, w in zip(targets, realised):
             self.asked.targets.append((t, w))
-            self._targets_log.write(json.dumps({
-                "flight": w.flight, "source": w.source, "robot": w.robot, "t_start": w.t_start,
-                "target": dict(zip(DEFAULT_FEATURES, map(float, t))), "realised": w.features(),
-                "params": w.params}) + "\n")
-        self._targets_log.flush()
+            self._note({"flight": w.flight, "source": w.source, "robot": w.robot, "t_start": w.t_start,
+                        "target": named(t), "realised": w.features(), "params": w.params}, self._targets_log)
         if self.cfg.unit == "team":
             self.asked.generated.append(realised[0])
             self.asked.ratings.append((realised[0], self._rate(realised[0], "train", target=targets[0])))
@@ -373,7 +370,7 @@ class Study:
             record = self.store.append(Rating(self._ref(w), level, self.answerer.name, self._version()))
         self._note({"kind": "rate", "role": role, "record": record, "source": w.source, "robot": w.robot,
                     "t_start": w.t_start, "level": level, "params": w.params,
-                    "target": None if target is None else dict(zip(DEFAULT_FEATURES, map(float, target)))})
+                    "target": None if target is None else named(target)})
         return level
 
     def _ask_pairs(self, n: int) -> None:
@@ -398,9 +395,11 @@ class Study:
         fresh = [(pool[a], pool[b]) for a, b in idx if frozenset((id(pool[a]), id(pool[b]))) not in asked]
         return fresh[:n]
 
-    def _note(self, entry: dict) -> None:
-        self._log.write(json.dumps(entry) + "\n")
-        self._log.flush()
+    def _note(self, entry: dict, log=None) -> None:
+        """One JSON line to `log` (default questions.jsonl), flushed: an interrupted study keeps it."""
+        log = self._log if log is None else log
+        log.write(json.dumps(entry) + "\n")
+        log.flush()
 
     # ------------------------------------------------------------ training and measuring
 
